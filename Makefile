@@ -1,0 +1,55 @@
+# handd: two commands do everything on a fresh machine: `make demo` and `make test`.
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.setup-done
+BENCH_STAMP := $(VENV)/.bench-done
+
+.PHONY: setup demo test lint check format bench report model install uninstall clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml scripts/setup.sh
+	bash scripts/setup.sh
+	touch $@
+
+$(BENCH_STAMP): $(STAMP)
+	HANDD_EXTRAS=train,dev,bench bash scripts/setup.sh
+	touch $@
+
+demo: $(STAMP)
+	bash scripts/demo.sh
+
+test: $(STAMP)
+	$(BIN)/pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff format --check handd tests bench scripts
+	$(BIN)/ruff check handd tests bench scripts
+	$(BIN)/mypy handd
+
+check: lint test
+
+format: $(STAMP)
+	$(BIN)/ruff format handd tests bench scripts
+	$(BIN)/ruff check --fix handd tests bench scripts
+
+bench: $(BENCH_STAMP)
+	$(BIN)/python -m bench.run
+
+report: $(BENCH_STAMP)
+	$(BIN)/python -m bench.report
+
+# Retrains the shipped models from ../shared/data/speech (or DATA=...) and writes models/*.tflite + .json.
+DATA ?= ../shared/data/speech
+model: $(STAMP)
+	$(BIN)/handd train $(DATA) --arch paper --out models/paper.tflite
+	$(BIN)/handd train $(DATA) --arch kws --out models/kws.tflite
+
+install:
+	bash scripts/install.sh install
+
+uninstall:
+	bash scripts/install.sh uninstall
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,205 @@
+"""The classifier: an int8 TFLite model and its sidecar, checked against each other and this code.
+
+The sidecar (``models/kws.json`` beside ``models/kws.tflite``) is the model's description: labels, feature
+parameters, quantization, parameter count, training data, metrics and the sha256 of the .tflite. `load`
+refuses a model whose sidecar disagrees with it or with the feature code.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from handd import features
+from handd.errors import ModelError
+from handd.features import FeatureParams
+
+LABELS: tuple[str, ...] = ("zero", "one", "two", "three", "four", "five", "on", "off", "unknown")
+SIDECAR_FORMAT = "handd-model/1"
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "kws.tflite"
+
+
+def sidecar_path(model_path: str | Path) -> Path:
+    return Path(model_path).with_suffix(".json")
+
+
+def sha256_of(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+@dataclass(frozen=True)
+class Quantization:
+    """Affine int8 quantization: real = scale * (q - zero_point)."""
+
+    dtype: str
+    scale: float
+    zero_point: int
+
+
+@dataclass(frozen=True)
+class Prediction:
+    label: str
+    confidence: float
+    scores: dict[str, float]
+    invoke_s: float = 0.0
+    feature_s: float = 0.0
+
+
+@dataclass
+class Timings:
+    """Seconds spent per stage in the last call (for the benchmark)."""
+
+    quantize_s: float = 0.0
+    invoke_s: float = 0.0
+    dequantize_s: float = 0.0
+
+
+def _interpreter_class() -> Any:
+    try:
+        from ai_edge_litert.interpreter import Interpreter
+
+        return Interpreter
+    except ImportError:
+        pass
+    try:
+        from tflite_runtime.interpreter import Interpreter
+
+        return Interpreter
+    except ImportError as error:
+        raise ModelError("runtime", "no TFLite runtime: install ai-edge-litert (or tflite-runtime)") from error
+
+
+def make_interpreter(model_path: Path, threads: int = 1, xnnpack: bool = True) -> Any:
+    """A TFLite interpreter; ``xnnpack=False`` uses the built-in kernels only."""
+    interpreter_class = _interpreter_class()
+    kwargs: dict[str, Any] = {"model_path": str(model_path), "num_threads": threads}
+    if not xnnpack:
+        try:
+            from ai_edge_litert.interpreter import OpResolverType
+        except ImportError:
+            from tflite_runtime.interpreter import OpResolverType
+        kwargs["experimental_op_resolver_type"] = OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES
+    try:
+        interpreter = interpreter_class(**kwargs)
+        interpreter.allocate_tensors()
+    except (ValueError, RuntimeError) as error:
+        raise ModelError(str(model_path), f"not a usable TFLite model ({error})") from error
+    return interpreter
+
+
+@dataclass
+class Classifier:
+    """A loaded, checked model. `predict` takes a feature, `classify` takes 1 s of audio."""
+
+    model_path: Path
+    sidecar: dict[str, Any]
+    params: FeatureParams
+    labels: tuple[str, ...]
+    input_quant: Quantization
+    output_quant: Quantization
+    interpreter: Any
+    timings: Timings = field(default_factory=Timings)
+
+    @classmethod
+    def load(cls, model_path: str | Path = DEFAULT_MODEL, threads: int = 1, xnnpack: bool = True) -> Classifier:
+        path = Path(model_path)
+        name = str(path)
+        if not path.is_file():
+            raise ModelError(name, "no such model file")
+        side = sidecar_path(path)
+        if not side.is_file():
+            raise ModelError(str(side), "the model's sidecar is missing (every model travels with its .json)")
+        try:
+            sidecar = json.loads(side.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise ModelError(str(side), f"sidecar is not valid JSON ({error})") from error
+        if not isinstance(sidecar, dict) or sidecar.get("format") != SIDECAR_FORMAT:
+            raise ModelError(str(side), f"sidecar format is not {SIDECAR_FORMAT!r}")
+        digest = sha256_of(path)
+        if sidecar.get("tflite_sha256") != digest:
+            raise ModelError(
+                name, f"sha256 {digest[:12]}... does not match the sidecar's {str(sidecar.get('tflite_sha256'))[:12]}..."
+            )
+        labels = tuple(sidecar.get("labels", ()))
+        if labels != LABELS:
+            raise ModelError(str(side), f"labels {list(labels)} are not handd's {list(LABELS)}")
+        try:
+            params = FeatureParams.from_dict(dict(sidecar["feature"]), str(side))
+            input_quant = Quantization(**sidecar["input"]["quantization"])
+            output_quant = Quantization(**sidecar["output"]["quantization"])
+        except (KeyError, TypeError) as error:
+            raise ModelError(str(side), f"sidecar lacks or mangles {error}") from error
+        interpreter = make_interpreter(path, threads=threads, xnnpack=xnnpack)
+        model = cls(path, sidecar, params, labels, input_quant, output_quant, interpreter)
+        model._check_tensors(str(side))
+        return model
+
+    def _check_tensors(self, side: str) -> None:
+        inp = self.interpreter.get_input_details()[0]
+        out = self.interpreter.get_output_details()[0]
+        features.check_params(self.params, tuple(int(d) for d in inp["shape"]), str(self.model_path))
+        for what, detail, quant in (("input", inp, self.input_quant), ("output", out, self.output_quant)):
+            dtype = np.dtype(detail["dtype"]).name
+            scale, zero_point = detail["quantization"]
+            if dtype != quant.dtype:
+                raise ModelError(side, f"{what} dtype is {dtype} in the model, {quant.dtype} in the sidecar")
+            if dtype == "int8" and (
+                not np.isclose(scale, quant.scale, rtol=1e-6) or int(zero_point) != quant.zero_point
+            ):
+                raise ModelError(side, f"{what} quantization ({scale}, {zero_point}) disagrees with the sidecar")
+        if int(np.prod(out["shape"])) != len(self.labels):
+            raise ModelError(str(self.model_path), f"output has {out['shape']} values, not {len(self.labels)}")
+
+    @property
+    def input_shape(self) -> tuple[int, ...]:
+        return tuple(int(d) for d in self.interpreter.get_input_details()[0]["shape"])
+
+    def scores(self, feature: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """Class probabilities for one feature (float, as `features.compute` returns it)."""
+        inp = self.interpreter.get_input_details()[0]
+        out = self.interpreter.get_output_details()[0]
+        t0 = time.perf_counter()
+        x = feature.reshape(self.input_shape)
+        if self.input_quant.dtype == "int8":
+            q = np.round(x / self.input_quant.scale + self.input_quant.zero_point)
+            x = np.clip(q, -128, 127).astype(np.int8)
+        else:
+            x = x.astype(np.float32)
+        t1 = time.perf_counter()
+        self.interpreter.set_tensor(inp["index"], x)
+        self.interpreter.invoke()
+        raw = self.interpreter.get_tensor(out["index"]).reshape(-1)
+        t2 = time.perf_counter()
+        if self.output_quant.dtype == "int8":
+            probs = (raw.astype(np.float32) - self.output_quant.zero_point) * self.output_quant.scale
+        else:
+            probs = raw.astype(np.float32)
+        self.timings = Timings(t1 - t0, t2 - t1, time.perf_counter() - t2)
+        return probs
+
+    def predict(self, feature: npt.NDArray[np.float32]) -> Prediction:
+        probs = self.scores(feature)
+        best = int(np.argmax(probs))
+        return Prediction(
+            label=self.labels[best],
+            confidence=float(probs[best]),
+            scores={label: round(float(p), 4) for label, p in zip(self.labels, probs, strict=True)},
+            invoke_s=self.timings.invoke_s,
+        )
+
+    def classify(self, samples: npt.NDArray[Any], rate: int = features.SAMPLE_RATE) -> Prediction:
+        """One window of audio (int16 units or int16), any rate, exactly as the daemon does it."""
+        t0 = time.perf_counter()
+        feature = features.compute(samples, self.params, rate)
+        t1 = time.perf_counter()
+        prediction = self.predict(feature)
+        return Prediction(
+            prediction.label, prediction.confidence, prediction.scores, prediction.invoke_s, t1 - t0
+        )

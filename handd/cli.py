@@ -1,0 +1,145 @@
+"""`handd`: the daemon and its tools (run, replay, classify, eval, train).
+
+Every subcommand's implementation lives in its own module and is imported only when chosen, so `classify`
+needs neither pyaudio nor tensorflow and `run` never imports tensorflow.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from handd import __version__
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if not hasattr(args, "func"):
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        return 130
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="handd", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"handd {__version__}")
+    sub = parser.add_subparsers(metavar="COMMAND")
+
+    run = sub.add_parser("run", help="the daemon (what systemd starts)")
+    run.add_argument("--config", type=Path, default=None, help="YAML configuration (default /etc/handd/handd.yaml)")
+    run.add_argument("--socket", type=Path, default=None, help="control socket path (overrides the config)")
+    run.set_defaults(func=_run)
+
+    replay = sub.add_parser("replay", help="the whole pipeline over a recording, simulated hand, JSON on stdout")
+    replay.add_argument("wav", type=Path)
+    replay.add_argument("--config", type=Path, default=None)
+    replay.add_argument("--realtime", action="store_true", help="pace the recording in real time")
+    replay.set_defaults(func=_replay)
+
+    classify = sub.add_parser("classify", help="classify whole clips, one JSON line per file")
+    classify.add_argument("wavs", type=Path, nargs="+", metavar="WAV")
+    classify.add_argument("--model", type=Path, default=None)
+    classify.set_defaults(func=_classify)
+
+    evaluate = sub.add_parser("eval", help="evaluate a model on labelled clips or a stream")
+    eval_sub = evaluate.add_subparsers(metavar="WHAT")
+    clips = eval_sub.add_parser("clips", help="per-class recall, balanced accuracy, confusion matrix")
+    clips.add_argument("folder", type=Path)
+    clips.add_argument("--model", type=Path, action="append", default=None, help="repeatable")
+    clips.add_argument("--split", choices=("all", "val", "test"), default="all", help="which speakers to use")
+    clips.add_argument("--out", type=Path, default=Path("runs/eval"))
+    clips.set_defaults(func=_eval_clips)
+    stream = eval_sub.add_parser("stream", help="build a labelled stream, replay it, score the pipeline")
+    stream.add_argument("folder", type=Path)
+    stream.add_argument("--config", type=Path, default=None)
+    stream.add_argument("--minutes", type=float, default=10.0)
+    stream.add_argument("--split", choices=("all", "val", "test"), default="val")
+    stream.add_argument("--seed", type=int, default=0)
+    stream.add_argument("--out", type=Path, default=Path("runs/stream"))
+    stream.set_defaults(func=_eval_stream)
+
+    train = sub.add_parser("train", help="train a model on a Speech Commands-style folder (train extra)")
+    train.add_argument("data", type=Path)
+    train.add_argument("--arch", choices=("kws", "paper"), default="kws")
+    train.add_argument("--out", type=Path, default=Path("models/kws.tflite"))
+    train.add_argument("--epochs", type=int, default=None)
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--synth", choices=("on", "off"), default="on", help="add synthesized speech")
+    train.add_argument("--cache", type=Path, default=Path("cache"))
+    train.add_argument("--report", type=Path, default=None, help="folder for the report (default beside --out)")
+    train.add_argument("--max-minutes", type=float, default=30.0)
+    train.set_defaults(func=_train)
+    return parser
+
+
+def _run(args: argparse.Namespace) -> int:
+    from handd import daemon
+
+    return daemon.main_run(args.config, args.socket)
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from handd import daemon
+
+    return daemon.main_replay(args.wav, args.config, realtime=args.realtime)
+
+
+def _classify(args: argparse.Namespace) -> int:
+    from handd import wavfile
+    from handd.classifier import DEFAULT_MODEL, Classifier
+    from handd.errors import AudioError, ModelError
+
+    try:
+        model = Classifier.load(args.model or DEFAULT_MODEL)
+    except ModelError as error:
+        print(f"handd classify: {error}", file=sys.stderr)
+        return 2
+    failures = 0
+    for path in args.wavs:
+        try:
+            samples = wavfile.one_second(wavfile.read(path))
+        except AudioError as error:
+            print(f"handd classify: {error}", file=sys.stderr)
+            failures += 1
+            continue
+        prediction = model.classify(samples)
+        record = {
+            "file": str(path),
+            "label": prediction.label,
+            "confidence": round(prediction.confidence, 4),
+            "scores": prediction.scores,
+        }
+        print(json.dumps(record), flush=True)
+    return 1 if failures else 0
+
+
+def _eval_clips(args: argparse.Namespace) -> int:
+    from handd import evaluate
+
+    return evaluate.main_clips(args.folder, args.model, args.split, args.out)
+
+
+def _eval_stream(args: argparse.Namespace) -> int:
+    from handd import stream_eval
+
+    return stream_eval.main(args.folder, args.config, args.minutes, args.split, args.seed, args.out)
+
+
+def _train(args: argparse.Namespace) -> int:
+    try:
+        from handd import train
+    except ImportError as error:
+        print(f"handd train: needs the train extra (pip install 'handd[train]'): {error}", file=sys.stderr)
+        return 2
+    return train.main(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,167 @@
+"""Features: one 1 s window of 16 kHz audio -> a 2D array the classifier reads.
+
+Two kinds, both used identically by training and inference; the model sidecar says which one a model uses
+and `check_params` refuses a sidecar whose parameters differ from what this code computes.
+
+- ``spectrogram``: the paper's feature exactly, ``log(scipy.signal.spectrogram(x, fs=16000) + 1e-10)`` with
+  scipy's defaults (nperseg 256, noverlap 32, Tukey 0.25 window): 129 x 71, x in int16 units.
+- ``logmel``: log mel energies, 25 ms Hann frames every 10 ms, 512-point FFT, 40 bands 20-7600 Hz:
+  40 x 98. Cheaper for the network and more robust to band-limited microphones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+from math import gcd
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from handd.errors import ModelError
+
+SAMPLE_RATE = 16000
+WINDOW_SAMPLES = SAMPLE_RATE  # one second
+INT16_SCALE = 32768.0
+
+FloatArray = npt.NDArray[np.float32]
+FeatureKind = Literal["spectrogram", "logmel"]
+
+
+@dataclass(frozen=True)
+class FeatureParams:
+    """Everything that decides a feature's numbers; stored in the model sidecar."""
+
+    kind: FeatureKind = "spectrogram"
+    sample_rate: int = SAMPLE_RATE
+    """Hz, after resampling."""
+    window_samples: int = WINDOW_SAMPLES
+    """Samples per classified window (1 s)."""
+    log_offset: float = 1e-10
+    """Added before the log (the paper's 1e-10)."""
+    # spectrogram (scipy defaults)
+    nperseg: int = 256
+    noverlap: int = 32
+    # logmel
+    frame_samples: int = 400
+    hop_samples: int = 160
+    n_fft: int = 512
+    n_mels: int = 40
+    f_min_hz: float = 20.0
+    f_max_hz: float = 7600.0
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, columns) of the feature: frequency x time."""
+        if self.kind == "spectrogram":
+            step = self.nperseg - self.noverlap
+            return (self.nperseg // 2 + 1, (self.window_samples - self.noverlap) // step)
+        return (self.n_mels, 1 + (self.window_samples - self.frame_samples) // self.hop_samples)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "sidecar") -> FeatureParams:
+        known = set(cls.__dataclass_fields__)
+        unknown = set(data) - known
+        if unknown:
+            raise ModelError(source, f"feature parameters {sorted(unknown)} are not known to this handd")
+        params = cls(**data)
+        if params.kind not in ("spectrogram", "logmel"):
+            raise ModelError(source, f"feature kind {params.kind!r} is not one of spectrogram, logmel")
+        return params
+
+
+PAPER = FeatureParams(kind="spectrogram")
+LOGMEL = FeatureParams(kind="logmel")
+
+
+def to_int16_units(audio: npt.NDArray[Any]) -> npt.NDArray[np.float64]:
+    """int16 samples as they are; float samples in [-1, 1] scaled to int16 units (the paper's scale)."""
+    if np.issubdtype(audio.dtype, np.integer):
+        return audio.astype(np.float64)
+    return audio.astype(np.float64) * INT16_SCALE
+
+
+def resample(audio: npt.NDArray[Any], rate: int, target: int = SAMPLE_RATE) -> npt.NDArray[np.float64]:
+    """Polyphase resampling to ``target`` Hz (no-op at the target rate)."""
+    samples = np.asarray(audio, dtype=np.float64)
+    if rate == target:
+        return samples
+    from scipy.signal import resample_poly
+
+    common = gcd(int(rate), int(target))
+    return np.asarray(resample_poly(samples, target // common, int(rate) // common), dtype=np.float64)
+
+
+def compute(audio: npt.NDArray[Any], params: FeatureParams = PAPER, rate: int = SAMPLE_RATE) -> FloatArray:
+    """The feature of one window: int16 or float audio at any ``rate``, resampled, then fit to 1 s.
+
+    A window that is not exactly ``window_samples`` long after resampling is zero-padded or cut at the end:
+    callers that care which second is used choose it first (see `handd.wavfile.one_second`).
+    """
+    x = to_int16_units(np.asarray(audio))
+    if x.ndim != 1:
+        raise ValueError(f"feature input must be mono (1-D), got shape {x.shape}")
+    x = resample(x, rate, params.sample_rate)
+    n = params.window_samples
+    if x.shape[0] != n:
+        x = np.pad(x[:n], (0, max(0, n - x.shape[0])))
+    if params.kind == "spectrogram":
+        return _spectrogram(x, params)
+    return _logmel(x, params)
+
+
+def _spectrogram(x: npt.NDArray[np.float64], params: FeatureParams) -> FloatArray:
+    from scipy.signal import spectrogram
+
+    _, _, sxx = spectrogram(x, fs=params.sample_rate, nperseg=params.nperseg, noverlap=params.noverlap)
+    return np.log(sxx + params.log_offset).astype(np.float32)
+
+
+def _logmel(x: npt.NDArray[np.float64], params: FeatureParams) -> FloatArray:
+    frames = np.lib.stride_tricks.sliding_window_view(x, params.frame_samples)[:: params.hop_samples]
+    window, mel = _logmel_tables(params)
+    spectrum = np.fft.rfft(frames * window, n=params.n_fft)
+    power = spectrum.real**2 + spectrum.imag**2
+    energies = mel @ power.T
+    # Scale back from int16 units so the log sits near zero for speech (keeps int8 quantization well used).
+    return np.log(energies / INT16_SCALE**2 + params.log_offset).astype(np.float32)
+
+
+@lru_cache(maxsize=4)
+def _logmel_tables(params: FeatureParams) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    window = np.hanning(params.frame_samples + 1)[:-1]
+    return window, mel_filterbank(params)
+
+
+def mel_filterbank(params: FeatureParams) -> npt.NDArray[np.float64]:
+    """HTK-style triangular mel filters, (n_mels, n_fft // 2 + 1)."""
+
+    def hz_to_mel(hz: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        return 2595.0 * np.log10(1.0 + hz / 700.0)
+
+    def mel_to_hz(mel: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        return 700.0 * (10.0 ** (mel / 2595.0) - 1.0)
+
+    edges_mel = np.linspace(
+        hz_to_mel(np.array(params.f_min_hz)), hz_to_mel(np.array(params.f_max_hz)), params.n_mels + 2
+    )
+    edges = mel_to_hz(edges_mel)
+    bins = np.fft.rfftfreq(params.n_fft, d=1.0 / params.sample_rate)
+    lower, centre, upper = edges[:-2, None], edges[1:-1, None], edges[2:, None]
+    rising = (bins[None, :] - lower) / (centre - lower)
+    falling = (upper - bins[None, :]) / (upper - centre)
+    return np.maximum(0.0, np.minimum(rising, falling))
+
+
+def check_params(params: FeatureParams, expected_shape: tuple[int, ...], source: str) -> None:
+    """Refuse a model whose input shape is not what these parameters compute."""
+    rows, cols = params.shape
+    if tuple(d for d in expected_shape if d != 1) != (rows, cols):
+        raise ModelError(
+            source,
+            f"model input shape {tuple(expected_shape)} does not match the {params.kind} feature {rows}x{cols}",
+        )
