@@ -35,6 +35,7 @@ class ConfigError(HanddError):
 
     def __init__(self, key_path: str, message: str, value: Any = None) -> None:
         self.key_path = key_path
+        self.message = message
         self.value = value
         super().__init__(f"{key_path}: {message}" if key_path else message)
 

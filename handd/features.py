@@ -79,10 +79,12 @@ LOGMEL = FeatureParams(kind="logmel")
 
 
 def to_int16_units(audio: npt.NDArray[Any]) -> npt.NDArray[np.float64]:
-    """int16 samples as they are; float samples in [-1, 1] scaled to int16 units (the paper's scale)."""
-    if np.issubdtype(audio.dtype, np.integer):
-        return audio.astype(np.float64)
-    return audio.astype(np.float64) * INT16_SCALE
+    """Samples as float64 in int16 units (the paper's scale, what scipy reads from a 16-bit WAV).
+
+    Every stage of handd carries audio this way (int16 arrays, or float arrays already in int16 units);
+    float audio in [-1, 1] must be multiplied by `INT16_SCALE` first.
+    """
+    return np.asarray(audio, dtype=np.float64)
 
 
 def resample(audio: npt.NDArray[Any], rate: int, target: int = SAMPLE_RATE) -> npt.NDArray[np.float64]:
@@ -97,7 +99,7 @@ def resample(audio: npt.NDArray[Any], rate: int, target: int = SAMPLE_RATE) -> n
 
 
 def compute(audio: npt.NDArray[Any], params: FeatureParams = PAPER, rate: int = SAMPLE_RATE) -> FloatArray:
-    """The feature of one window: int16 or float audio at any ``rate``, resampled, then fit to 1 s.
+    """The feature of one window: int16 audio (or float in int16 units) at any ``rate``, resampled, fit to 1 s.
 
     A window that is not exactly ``window_samples`` long after resampling is zero-padded or cut at the end:
     callers that care which second is used choose it first (see `handd.wavfile.one_second`).

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import struct
 import wave
 from pathlib import Path
 
@@ -34,7 +35,7 @@ def read_native(path: str | Path) -> tuple[Float64Array, int]:
 
     try:
         rate, data = wavfile.read(p)
-    except (ValueError, EOFError, OSError, IndexError) as error:  # scipy's errors for bad RIFF data
+    except (ValueError, EOFError, OSError, IndexError, struct.error) as error:  # scipy on bad RIFF data
         raise AudioError(name, f"not a readable WAV file ({error})") from error
     if rate <= 0:
         raise AudioError(name, f"sample rate {rate} is not positive")

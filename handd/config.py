@@ -1,0 +1,110 @@
+"""The configuration: one YAML file -> one frozen `Config`, validated at load.
+
+Each stage owns its settings dataclass; this module composes them. Unknown keys are refused and every error
+names the key path, the bad value and what is allowed. Relative paths are relative to the config file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import yaml
+
+from handd.actuator import ActuatorSettings
+from handd.capture import CaptureSettings
+from handd.classifier import DEFAULT_MODEL
+from handd.control import ControlSettings
+from handd.controller import ControllerSettings
+from handd.decision import DecisionSettings
+from handd.errors import ConfigError
+from handd.gestures import GestureSettings
+from handd.settings import build, setting
+from handd.trigger import TriggerSettings
+
+DEFAULT_CONFIG = Path("/etc/handd/handd.yaml")
+
+
+@dataclass(frozen=True)
+class AudioConfig:
+    """Where the audio comes from."""
+
+    source: Literal["microphone", "wav"] = setting("microphone", "microphone (PyAudio) or wav (a recording)")
+    wav_path: str = setting("", "the recording for source: wav (relative to this file)")
+    loop: bool = setting(False, "source: wav starts again at its end")
+    realtime: bool = setting(True, "source: wav is paced in real time (false: as fast as possible)")
+    capture: CaptureSettings = setting(default_factory=CaptureSettings, doc="microphone settings")
+
+    def check(self, key_path: str) -> None:
+        if self.source == "wav" and not self.wav_path:
+            raise ConfigError(f"{key_path}.wav_path", "is required when source is wav")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The keyword model."""
+
+    path: str = setting(str(DEFAULT_MODEL), "the .tflite file; its .json sidecar must sit beside it")
+    threads: int = setting(1, "TFLite interpreter threads", min=1, max=8)
+    xnnpack: bool = setting(False, "use the XNNPACK delegate (measured slower for int8 here: see bench)")
+
+
+@dataclass(frozen=True)
+class HardwareConfig:
+    """The actuator board."""
+
+    driver: Literal["ltc2605", "simulated"] = setting(
+        "ltc2605", "ltc2605 (smbus2 on /dev/i2c-N) or simulated (the in-package fake LTC2605)"
+    )
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    format: Literal["auto", "json", "console"] = setting("auto", "auto: JSON unless stdout is a TTY")
+
+
+@dataclass(frozen=True)
+class Config:
+    audio: AudioConfig = setting(default_factory=AudioConfig)
+    model: ModelConfig = setting(default_factory=ModelConfig)
+    trigger: TriggerSettings = setting(default_factory=TriggerSettings)
+    decision: DecisionSettings = setting(default_factory=DecisionSettings)
+    gestures: GestureSettings = setting(default_factory=GestureSettings)
+    controller: ControllerSettings = setting(default_factory=ControllerSettings)
+    hardware: HardwareConfig = setting(default_factory=HardwareConfig)
+    actuator: ActuatorSettings = setting(default_factory=ActuatorSettings)
+    control: ControlSettings = setting(default_factory=ControlSettings)
+    log: LogConfig = setting(default_factory=LogConfig)
+
+
+def load_config(path: str | Path | None) -> Config:
+    """The config at ``path`` (None: built-in defaults), paths made absolute, fully validated."""
+    if path is None:
+        return Config()
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as error:
+        raise ConfigError("", f"cannot read config file {p}: {error.strerror}") from error
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ConfigError("", f"{p}: malformed YAML{where}: {getattr(error, 'problem', error)}") from error
+    try:
+        config = build(Config, data)
+    except ConfigError as error:
+        raise ConfigError(error.key_path, f"{error.message} (in {p})", error.value) from error
+    return _resolve_paths(config, p.resolve().parent)
+
+
+def _resolve_paths(config: Config, base: Path) -> Config:
+    def absolute(value: str) -> str:
+        return str(base / value) if value and not Path(value).is_absolute() else value
+
+    audio = dataclasses.replace(config.audio, wav_path=absolute(config.audio.wav_path))
+    model = dataclasses.replace(config.model, path=absolute(config.model.path))
+    return dataclasses.replace(config, audio=audio, model=model)

@@ -1,0 +1,273 @@
+"""The daemon: capture -> trigger -> classifier -> decision -> hand, under one asyncio TaskGroup.
+
+Start-up order: open the I2C bus and relax every channel, load and check the model, start the control socket,
+then tell systemd READY=1. Shutdown order (SIGTERM, SIGINT, end of a replay, any unhandled error, a stalled
+actuator loop): stop capture, relax every channel (deadline), close the bus, close the socket, exit.
+Pipeline time is audio time (`AudioClock`), so `handd replay` makes the same decisions as live operation.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import signal
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from handd import logs
+from handd.actuator import Actuator
+from handd.capture import AudioSource, PyAudioSource, WavSource
+from handd.classifier import Classifier
+from handd.config import DEFAULT_CONFIG, Config, load_config
+from handd.control import ControlServer
+from handd.controller import Controller
+from handd.decision import Accepted, Decider
+from handd.errors import ConfigError, HanddError, ModelError
+from handd.features import SAMPLE_RATE
+from handd.gestures import GestureMachine
+from handd.hand import Hand
+from handd.ltc2605 import FakeLTC2605, I2CBus, SMBusI2C
+from handd.notify import Notifier
+from handd.trigger import Trigger, Window
+
+RELAX_DEADLINE_S = 1.0
+EXIT_OK, EXIT_ERROR, EXIT_CONFIG = 0, 1, 2
+
+
+class AudioClock:
+    """Stream time from the number of samples seen: the pipeline's only clock."""
+
+    def __init__(self, rate: int = SAMPLE_RATE) -> None:
+        self.rate = rate
+        self.samples = 0
+
+    def advance(self, samples: int) -> None:
+        self.samples += samples
+
+    def now(self) -> float:
+        return self.samples / self.rate
+
+
+class _Shutdown(Exception):
+    """Raised inside the task group to end it in order."""
+
+
+@dataclasses.dataclass
+class Pipeline:
+    """Everything one daemon run holds; built by `build`, run by `run`."""
+
+    config: Config
+    source: AudioSource
+    bus: I2CBus
+    emit: logs.Emitter
+    notifier: Notifier
+    socket_path: Path | None
+    flush_each_chunk: bool = False
+    clock: AudioClock = dataclasses.field(default_factory=AudioClock)
+
+    async def run(self) -> int:
+        config, emit, clock = self.config, self.emit, self.clock
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(signum, _request_stop, stop, emit, signum)
+        hand: Hand | None = None
+        actuator = Actuator(
+            self.bus,
+            config.actuator,
+            clock=clock.now,
+            emit=emit,
+            on_fault=lambda: hand.fault("i2c") if hand else None,
+            heartbeat=self._heartbeat,
+        )
+        server: ControlServer | None = None
+        exit_code = EXIT_OK
+        try:
+            await actuator.start()  # every channel relaxed before anything else
+            try:
+                model = await asyncio.to_thread(Classifier.load, config.model.path, config.model.threads,
+                                                config.model.xnnpack)
+            except ModelError as error:
+                emit({"event": "model_error", **error.context()})
+                return EXIT_CONFIG
+            hand = Hand(
+                GestureMachine(config.gestures),
+                Controller(config.controller, emit=emit),
+                actuator,
+                clock.now,
+                emit,
+                model_name=Path(config.model.path).stem,
+            )
+            hand.overruns = lambda: self.source.dropped
+            if self.socket_path is not None:
+                server = ControlServer(
+                    dataclasses.replace(config.control, socket_path=str(self.socket_path)), hand, emit
+                )
+                await server.start()
+            emit({"event": "ready", "model": str(config.model.path), "state": hand.gestures.state})
+            self.notifier.ready()
+            self.notifier.status(f"state {hand.gestures.state}")
+            async with asyncio.TaskGroup() as group:
+                group.create_task(actuator.run(), name="actuator")
+                group.create_task(self._listen(model, hand, actuator, stop), name="recognizer")
+                group.create_task(_stop_on(stop), name="shutdown")
+        except* _Shutdown:
+            pass
+        except* HanddError as errors:
+            for error in errors.exceptions:
+                emit({"event": "crash", **error.context()})  # type: ignore[attr-defined]
+            exit_code = EXIT_ERROR
+        except* Exception as errors:
+            for error in errors.exceptions:
+                emit({"event": "crash", "error": type(error).__name__, "message": str(error)})
+            exit_code = EXIT_ERROR
+        finally:
+            self.notifier.stopping()
+            with contextlib.suppress(Exception):
+                self.source.close()
+            if hand is not None:
+                hand.relax("shutdown")
+            await actuator.relax_and_close(RELAX_DEADLINE_S)
+            if server is not None:
+                await server.close()
+            for signum in (signal.SIGTERM, signal.SIGINT):
+                loop.remove_signal_handler(signum)
+            emit({"event": "stopped", "exit_code": exit_code, "audio_t": round(clock.now(), 3)})
+        return exit_code
+
+    async def _listen(self, model: Classifier, hand: Hand, actuator: Actuator, stop: asyncio.Event) -> None:
+        trigger = Trigger(self.config.trigger)
+        decider = Decider(self.config.decision)
+        async for chunk in self.source.frames():
+            self.clock.advance(len(chunk))
+            for window in trigger.process(chunk):
+                await self._recognize(window, model, decider, hand)
+            hand.tick(self.clock.now())
+            if self.flush_each_chunk:
+                await actuator.flush()
+            if stop.is_set():
+                break
+        stop.set()
+
+    async def _recognize(self, window: Window, model: Classifier, decider: Decider, hand: Hand) -> None:
+        started = time.perf_counter()
+        prediction = await asyncio.to_thread(model.classify, window.samples)
+        compute_s = time.perf_counter() - started
+        now = self.clock.now()
+        outcome = decider.step(prediction.scores, now)
+        hand.counters["utterances"] += 1
+        record: dict[str, Any] = {
+            "event": "utterance",
+            "label": prediction.label,
+            "confidence": round(prediction.confidence, 4),
+            "speech_start_t": round(window.speech_start_t, 3),
+            "speech_end_t": round(window.speech_end_t, 3),
+            "audio_t": round(now, 3),
+            "latency_s": round(now - window.speech_end_t + compute_s, 4),
+            "compute_ms": round(compute_s * 1000, 2),
+        }
+        if isinstance(outcome, Accepted):
+            result = hand.command(outcome.word, outcome.confidence, now)
+            record.update(word=outcome.word, gesture=result.reason, pose=list(hand.pose))
+        else:
+            hand.counters["rejected"] += 1
+            record.update(word=None, rejected=decider.last_reason)
+        record["codes"] = list(hand.controller.status().get("codes", []))
+        self.emit(record)
+        self.notifier.status(f"state {hand.gestures.state}; last {record.get('word') or '-'}")
+
+    _last_watchdog = 0.0
+
+    def _heartbeat(self) -> None:
+        wall = time.monotonic()
+        if wall - self._last_watchdog >= 1.0:
+            self._last_watchdog = wall
+            self.notifier.watchdog()
+
+
+def _request_stop(stop: asyncio.Event, emit: logs.Emitter, signum: int) -> None:
+    emit({"event": "signal", "signal": signal.Signals(signum).name})
+    stop.set()
+
+
+async def _stop_on(stop: asyncio.Event) -> None:
+    await stop.wait()
+    raise _Shutdown
+
+
+def open_bus(config: Config, clock: Callable[[], float], emit: logs.Emitter) -> I2CBus:
+    if config.hardware.driver == "simulated":
+        return FakeLTC2605(address=config.actuator.address, clock=clock, emit=emit)
+    return SMBusI2C(config.actuator.i2c_bus)
+
+
+def open_source(config: Config, emit: logs.Emitter) -> AudioSource:
+    audio = config.audio
+    if audio.source == "wav":
+        return WavSource(
+            Path(audio.wav_path), loop=audio.loop, realtime=audio.realtime,
+            chunk_samples=audio.capture.chunk_samples,
+        )
+    return PyAudioSource(audio.capture, emit=emit)
+
+
+def _configure_logs(config: Config | None) -> None:
+    choice = config.log.format if config else "auto"
+    logs.configure(json_output=None if choice == "auto" else choice == "json")
+
+
+def main_run(config_path: Path | None, socket_path: Path | None) -> int:
+    """`handd run`: the daemon as systemd starts it."""
+    logs.configure()
+    emit = logs.Emitter()
+    try:
+        config = load_config(config_path or DEFAULT_CONFIG)
+    except ConfigError as error:
+        emit({"event": "config_error", **error.context()})
+        print(f"handd: {error}", file=sys.stderr)
+        return EXIT_CONFIG
+    _configure_logs(config)
+    clock = AudioClock()
+    try:
+        bus = open_bus(config, clock.now, emit)
+        source = open_source(config, emit)
+    except HanddError as error:
+        emit({"event": "crash", **error.context()})
+        print(f"handd: {error}", file=sys.stderr)
+        return EXIT_ERROR
+    path = socket_path or Path(config.control.socket_path)
+    pipeline = Pipeline(config, source, bus, emit, Notifier.from_env(), path, clock=clock)
+    return asyncio.run(pipeline.run())
+
+
+def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> int:
+    """`handd replay`: the whole pipeline over a recording with the simulated hand; JSON on stdout."""
+    logs.configure(json_output=True)
+    emit = logs.Emitter()
+    try:
+        config = load_config(config_path)
+    except ConfigError as error:
+        emit({"event": "config_error", **error.context()})
+        print(f"handd replay: {error}", file=sys.stderr)
+        return EXIT_CONFIG
+    if not wav.is_file():
+        print(f"handd replay: {wav}: no such file", file=sys.stderr)
+        return EXIT_CONFIG
+    config = dataclasses.replace(
+        config,
+        audio=dataclasses.replace(config.audio, source="wav", wav_path=str(wav), loop=False, realtime=realtime),
+        hardware=dataclasses.replace(config.hardware, driver="simulated"),
+    )
+    clock = AudioClock()
+    try:
+        source = open_source(config, emit)
+    except HanddError as error:
+        print(f"handd replay: {error}", file=sys.stderr)
+        return EXIT_CONFIG
+    bus = open_bus(config, clock.now, emit)
+    pipeline = Pipeline(config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock)
+    return asyncio.run(pipeline.run())

@@ -1,0 +1,152 @@
+"""The hand as the daemon and the control socket see it: gestures -> controller -> actuator, plus status.
+
+`Hand` owns no I/O of its own: voice commands and control requests arrive as calls on the event loop,
+`tick(now)` steps the controller on audio time and hands the codes to the actuator task.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+from handd.actuator import Actuator
+from handd.controller import Controller
+from handd.errors import ControlError
+from handd.gestures import GestureMachine, GestureResult
+from handd.logs import Record
+
+Clock = Callable[[], float]
+
+HISTORY = 10
+
+
+class Hand:
+    """Joins the gesture state machine, the controller and the actuator; implements `HandControl`."""
+
+    def __init__(
+        self,
+        gestures: GestureMachine,
+        controller: Controller,
+        actuator: Actuator,
+        clock: Clock,
+        emit: Callable[[Record], None],
+        model_name: str = "",
+    ) -> None:
+        self.gestures = gestures
+        self.controller = controller
+        self.actuator = actuator
+        self.clock = clock
+        self.emit = emit
+        self.model_name = model_name
+        self.started_wall = time.monotonic()
+        self.pose: tuple[float, ...] = (0.0,) * 5
+        self.last_command: dict[str, Any] | None = None
+        self.history: collections.deque[dict[str, Any]] = collections.deque(maxlen=HISTORY)
+        self.counters = {"utterances": 0, "commands": 0, "rejected": 0, "gestures": 0}
+        self.overruns: Callable[[], int] = lambda: 0
+
+    # voice
+    def command(self, word: str, confidence: float, audio_t: float) -> GestureResult:
+        """An accepted word: the `command` record, then whatever the state machine does with it."""
+        self.counters["commands"] += 1
+        self.last_command = {"word": word, "confidence": round(confidence, 4), "audio_t": round(audio_t, 3)}
+        self.history.append(dict(self.last_command))
+        state_before = self.gestures.state
+        self.emit({"event": "command", **self.last_command, "state": state_before})
+        result = self.gestures.word(word, audio_t)
+        self._apply(result, word, audio_t)
+        return result
+
+    def _apply(self, result: GestureResult, source: str, now: float) -> None:
+        if result.pose is None:
+            return
+        self.pose = tuple(float(p) for p in result.pose)
+        self.controller.set_target(self.pose, now)
+        self.counters["gestures"] += 1
+        self.emit(
+            {
+                "event": "gesture",
+                "word": source,
+                "pose": list(self.pose),
+                "audio_t": round(now, 3),
+                "state": self.gestures.state,
+                "reason": result.reason,
+            }
+        )
+
+    def tick(self, now: float) -> None:
+        """Step the controller to audio time ``now`` and hand its codes to the actuator task."""
+        self.actuator.submit(self.controller.step(now))
+
+    def fault(self, why: str) -> None:
+        """The actuator gave up on the bus: relax, and hold in `fault` until cleared."""
+        now = self.clock()
+        result = self.gestures.fault(now, why)
+        self._apply(result, "fault", now)
+        self.emit({"event": "fault", "why": why, "audio_t": round(now, 3)})
+
+    def relax(self, source: str) -> None:
+        """Shutdown: the controller to zero at once (no slew), recorded as a gesture."""
+        now = self.clock()
+        self.pose = (0.0,) * 5
+        self.controller.relax_all()
+        self.emit({"event": "gesture", "word": source, "pose": list(self.pose), "audio_t": round(now, 3)})
+
+    # control socket
+    def status(self) -> dict[str, Any]:
+        controller = self.controller.status()
+        actuator = self.actuator.status()
+        return {
+            "state": self.gestures.state,
+            "pose": list(self.pose),
+            "last_command": self.last_command,
+            "history": list(self.history),
+            "channels": controller.get("channels", []),
+            "counters": {
+                **self.counters,
+                "overruns": self.overruns(),
+                "i2c_errors": actuator.get("i2c_errors", 0),
+                "i2c_writes": actuator.get("writes", 0),
+            },
+            "actuator": actuator,
+            "audio_t": round(self.clock(), 3),
+            "uptime_s": round(time.monotonic() - self.started_wall, 1),
+            "model": self.model_name,
+        }
+
+    def request(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
+        now = self.clock()
+        if op == "status":
+            return self.status()
+        if op == "thermal":
+            return {"channels": self.controller.status().get("channels", [])}
+        if op == "history":
+            return {"history": list(self.history)}
+        if op == "override":
+            pose = args.get("pose")
+            if isinstance(pose, list | tuple) and (
+                len(pose) != 5 or not all(isinstance(p, int | float) and math.isfinite(p) for p in pose)
+            ):
+                raise ControlError("bad_args", "pose must be five numbers between 0 and 1")
+            result = self.gestures.override(pose, now)  # type: ignore[arg-type]
+        elif op == "release":
+            result = self.gestures.release(now)
+        elif op == "arm":
+            result = self.gestures.arm(now)
+        elif op == "disarm":
+            result = self.gestures.disarm(now)
+        elif op == "stop":
+            result = self.gestures.stop(now)
+        elif op == "clear_fault":
+            result = self.gestures.clear_fault(now)
+        else:
+            raise ControlError("unknown_op", f"unknown request {op!r}")
+        if not result.accepted:
+            self.emit({"event": "refused", "op": op, "reason": result.reason, "state": self.gestures.state})
+            raise ControlError("refused", result.reason)
+        self._apply(result, op, now)
+        self.emit({"event": "control", "op": op, "state": self.gestures.state, "audio_t": round(now, 3)})
+        return {"state": self.gestures.state, "pose": list(self.pose)}

@@ -1,0 +1,297 @@
+"""`handd eval stream`: the whole pipeline scored on a labelled stream built from real clips.
+
+The stream: a background-noise bed (the folder's ``_background_noise_`` recordings, looped and cross-faded),
+utterances every few seconds, each scaled to a random SNR over the bed; about a third are other words
+(`unknown`). It is replayed through the daemon's own `Pipeline` (audio time, simulated hand) and scored:
+
+- recall per command word: a `command` record with the right word between the utterance's start and 1.5 s
+  after its end;
+- substitutions: a `command` record with another command word during a command utterance;
+- unknown accepted: a `command` record during an unknown utterance;
+- triggers in noise: a `command` record outside every utterance;
+- false movements: `gesture` records caused by a voice word that was not said (substitutions, accepted
+  unknowns and triggers in noise that moved a finger), per hour of stream;
+- latency from speech end (true end, from the clip's energy envelope) to the `command` record, plus compute;
+- replay speed: stream seconds per wall second.
+
+For the false-movement count the gestures start armed and `off` does not disarm, so every accepted number word
+would move the hand: the count is the pessimistic one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import time
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from handd import data, wavfile
+from handd.classifier import LABELS
+from handd.config import Config, load_config
+from handd.features import SAMPLE_RATE
+from handd.logs import Emitter, Record
+
+COMMANDS = tuple(label for label in LABELS if label != "unknown")
+MATCH_AFTER_END_S = 1.5
+
+
+@dataclass(frozen=True)
+class Utterance:
+    """One clip placed in the stream; times in stream seconds."""
+
+    label: str
+    word: str
+    path: str
+    speaker: str
+    start_t: float
+    speech_start_t: float
+    speech_end_t: float
+    end_t: float
+    snr_db: float
+
+
+@dataclass(frozen=True)
+class StreamSpec:
+    minutes: float = 10.0
+    snr_db: tuple[float, float] = (5.0, 30.0)
+    gap_s: tuple[float, float] = (2.0, 4.0)
+    other_fraction: float = 1 / 3
+    bed_dbfs: float = -45.0
+    seed: int = 0
+
+
+def speech_bounds(samples: npt.NDArray[np.float64], rate: int = SAMPLE_RATE) -> tuple[int, int]:
+    """First and last sample of the clip's speech: 10 ms frames within 30 dB of the loudest."""
+    hop = rate // 100
+    frames = samples[: len(samples) // hop * hop].reshape(-1, hop)
+    if frames.size == 0:
+        return 0, len(samples)
+    energy_db = 10 * np.log10(np.mean(frames * frames, axis=1) + 1e-3)
+    active = np.flatnonzero(energy_db > energy_db.max() - 30.0)
+    return int(active[0] * hop), int(min(len(samples), (active[-1] + 1) * hop))
+
+
+def _rms(x: npt.NDArray[np.float64]) -> float:
+    return float(np.sqrt(np.mean(x * x) + 1e-12))
+
+
+def build_stream(
+    clips: Sequence[data.Clip], noise: Sequence[Path], spec: StreamSpec
+) -> tuple[npt.NDArray[np.float64], list[Utterance]]:
+    """A random labelled stream of ``spec.minutes``: the samples (int16 units, 16 kHz) and the truth."""
+    rng = np.random.default_rng(spec.seed)
+    others = [c for c in clips if c.label == "unknown"]
+    by_label: dict[str, list[data.Clip]] = {}
+    for clip in clips:
+        if clip.label != "unknown":
+            by_label.setdefault(clip.label, []).append(clip)
+    if not by_label:
+        raise ValueError("no command-word clips to build a stream from")
+    labels = sorted(by_label)
+    budget_s = spec.minutes * 60 - spec.gap_s[1]
+    chosen: list[tuple[data.Clip, float]] = []
+    while budget_s > 0:
+        if others and rng.random() < spec.other_fraction:
+            group = others
+        else:
+            group = by_label[labels[int(rng.integers(len(labels)))]]
+        clip = group[int(rng.integers(len(group)))]
+        chosen.append((clip, float(rng.uniform(*spec.snr_db))))
+        budget_s -= 1.5 + float(np.mean(spec.gap_s))
+    return compose(chosen, noise, spec.gap_s, spec.bed_dbfs, rng)
+
+
+def compose(
+    chosen: Sequence[tuple[data.Clip, float]],
+    noise: Sequence[Path],
+    gap_s: tuple[float, float],
+    bed_dbfs: float,
+    rng: np.random.Generator,
+) -> tuple[npt.NDArray[np.float64], list[Utterance]]:
+    """The clips in order, each at its SNR over a noise bed, with random gaps; samples and truth."""
+    pieces = []
+    t = int(rng.uniform(*gap_s) * SAMPLE_RATE)
+    for clip, snr in chosen:
+        samples = wavfile.read(clip.path)
+        start, end = speech_bounds(samples)
+        samples = samples[max(0, start - 1600) : end + 1600]  # trim long silences, keep 100 ms
+        pieces.append((t, samples, clip, snr, speech_bounds(samples)))
+        t += len(samples) + int(rng.uniform(*gap_s) * SAMPLE_RATE)
+    total = t
+    bed = _noise_bed(noise, total, rng)
+    bed_rms = 32768.0 * 10 ** (bed_dbfs / 20)
+    bed *= bed_rms / _rms(bed)
+    stream = bed.copy()
+    utterances = []
+    for offset, samples, clip, snr, (start, end) in pieces:
+        gain = bed_rms * 10 ** (snr / 20) / _rms(samples[start:end])
+        stream[offset : offset + len(samples)] += samples * gain
+        utterances.append(
+            Utterance(
+                clip.label, clip.word, str(clip.path), clip.speaker, offset / SAMPLE_RATE,
+                (offset + start) / SAMPLE_RATE, (offset + end) / SAMPLE_RATE,
+                (offset + len(samples)) / SAMPLE_RATE, round(snr, 1),
+            )
+        )  # fmt: skip
+    peak = np.max(np.abs(stream))
+    if peak > 32767:
+        stream *= 32767 / peak
+    return stream, utterances
+
+
+def _noise_bed(noise: Sequence[Path], total: int, rng: np.random.Generator) -> npt.NDArray[np.float64]:
+    if not noise:
+        return rng.normal(0.0, 1.0, total)
+    recordings = [wavfile.read(path) for path in noise]
+    bed = np.zeros(total)
+    t = 0
+    while t < total:
+        source = recordings[int(rng.integers(len(recordings)))]
+        length = min(total - t, int(rng.uniform(5, 20) * SAMPLE_RATE), len(source))
+        begin = int(rng.integers(0, len(source) - length + 1))
+        piece = source[begin : begin + length] / _rms(source)
+        bed[t : t + length] = piece
+        t += length
+    return bed
+
+
+def score(utterances: Sequence[Utterance], records: Sequence[Record], duration_s: float) -> dict[str, Any]:
+    """The streaming metrics of the module doc from the pipeline's records."""
+    commands = [r for r in records if r.get("event") == "command"]
+    moves = [r for r in records if r.get("event") == "gesture" and r.get("word") in COMMANDS]
+    compute_ms = {round(float(r["audio_t"]), 3): float(r.get("compute_ms", 0.0)) for r in records
+                  if r.get("event") == "utterance"}  # fmt: skip
+
+    def utterance_at(t: float) -> Utterance | None:
+        for u in utterances:
+            if u.start_t <= t <= u.speech_end_t + MATCH_AFTER_END_S:
+                return u
+        return None
+
+    hits: Counter[str] = Counter()
+    said: Counter[str] = Counter(u.label for u in utterances)
+    substitutions = unknown_accepted = noise_triggers = false_moves = 0
+    latencies = []
+    matched: set[int] = set()
+    for record in commands:
+        t = float(record["audio_t"])
+        u = utterance_at(t)
+        if u is None:
+            noise_triggers += 1
+        elif u.label == "unknown":
+            unknown_accepted += 1
+        elif record["word"] == u.label and id(u) not in matched:
+            matched.add(id(u))
+            hits[u.label] += 1
+            latencies.append(t - u.speech_end_t + compute_ms.get(round(t, 3), 0.0) / 1000)
+        elif record["word"] != u.label:
+            substitutions += 1
+    for move in moves:
+        u = utterance_at(float(move["audio_t"]))
+        if u is None or u.label != move["word"]:
+            false_moves += 1
+    said_commands = sum(said[w] for w in COMMANDS)
+    hours = duration_s / 3600
+    return {
+        "duration_s": round(duration_s, 1),
+        "utterances": len(utterances),
+        "command_utterances": said_commands,
+        "other_utterances": said["unknown"],
+        "recall": round(sum(hits.values()) / said_commands, 4) if said_commands else None,
+        "recall_per_word": {w: round(hits[w] / said[w], 4) if said[w] else None for w in COMMANDS},
+        "substitutions": substitutions,
+        "unknown_accepted": unknown_accepted,
+        "unknown_accepted_rate": round(unknown_accepted / said["unknown"], 4) if said["unknown"] else None,
+        "triggers_in_noise": noise_triggers,
+        "false_movements": false_moves,
+        "false_movements_per_hour": round(false_moves / hours, 2) if hours else None,
+        "latency_p50_ms": round(float(np.percentile(latencies, 50)) * 1000, 1) if latencies else None,
+        "latency_p95_ms": round(float(np.percentile(latencies, 95)) * 1000, 1) if latencies else None,
+    }
+
+
+async def _replay(config: Config, wav: Path) -> tuple[list[Record], float]:
+    from handd.daemon import AudioClock, Pipeline
+    from handd.ltc2605 import FakeLTC2605
+    from handd.notify import Notifier
+
+    records: list[Record] = []
+    emit = Emitter(log=False)
+    emit.add_listener(records.append)
+    clock = AudioClock()
+    from handd.capture import WavSource
+
+    source = WavSource(wav, loop=False, realtime=False, chunk_samples=config.audio.capture.chunk_samples)
+    bus = FakeLTC2605(address=config.actuator.address, clock=clock.now, emit=emit)
+    pipeline = Pipeline(config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock)
+    started = time.perf_counter()
+    await pipeline.run()
+    return records, time.perf_counter() - started
+
+
+def evaluate(config: Config, clips: Sequence[data.Clip], noise: Sequence[Path], spec: StreamSpec,
+             out: Path) -> dict[str, Any]:  # fmt: skip
+    """Build the stream, replay it, score it; writes stream.wav, truth.json and metrics.json under ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    stream, utterances = build_stream(clips, noise, spec)
+    wav = out / "stream.wav"
+    wavfile.write(wav, stream)
+    (out / "truth.json").write_text(json.dumps([dataclasses.asdict(u) for u in utterances], indent=1))
+    config = dataclasses.replace(
+        config, gestures=dataclasses.replace(config.gestures, start_state="armed", off_disarms=False)
+    )
+    records, wall_s = asyncio.run(_replay(config, wav))
+    duration_s = len(stream) / SAMPLE_RATE
+    metrics = score(utterances, records, duration_s)
+    metrics["replay_speed_x"] = round(duration_s / wall_s, 1)
+    metrics["snr_db"] = list(spec.snr_db)
+    metrics["speakers"] = len({u.speaker for u in utterances})
+    metrics["model"] = config.model.path
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    with (out / "records.jsonl").open("w") as handle:
+        for record in records:
+            handle.write(json.dumps(record, default=str) + "\n")
+    return metrics
+
+
+def markdown(metrics: dict[str, Any]) -> str:
+    rows = [
+        ("stream", f"{metrics['duration_s'] / 60:.1f} min, {metrics['utterances']} utterances "
+                   f"({metrics['other_utterances']} other words), {metrics['speakers']} speakers, "
+                   f"SNR {metrics['snr_db'][0]:g}-{metrics['snr_db'][1]:g} dB"),
+        ("command recall", _pct(metrics["recall"])),
+        ("substitutions", str(metrics["substitutions"])),
+        ("unknown words accepted", f"{metrics['unknown_accepted']} ({_pct(metrics['unknown_accepted_rate'])})"),
+        ("triggers in noise", str(metrics["triggers_in_noise"])),
+        ("false movements per hour", str(metrics["false_movements_per_hour"])),
+        ("latency from speech end p50 / p95", f"{metrics['latency_p50_ms']} / {metrics['latency_p95_ms']} ms"),
+        ("replay speed", f"{metrics['replay_speed_x']}x real time"),
+    ]  # fmt: skip
+    lines = ["| metric | value |", "|---|---|", *(f"| {k} | {v} |" for k, v in rows)]
+    per_word = " ".join(f"{w} {_pct(r)}" for w, r in metrics["recall_per_word"].items())
+    return "\n".join([*lines, "", f"recall per word: {per_word}"])
+
+
+def _pct(value: float | None) -> str:
+    return "n/a" if value is None else f"{100 * value:.1f} %"
+
+
+def main(folder: Path, config_path: Path | None, minutes: float, split: str, seed: int, out: Path) -> int:
+    config = load_config(config_path)
+    dataset = data.load_folder(folder)
+    clips = dataset.select(split)  # type: ignore[arg-type]
+    if not clips:
+        print(f"handd eval stream: {folder} has no clips in split {split!r}")
+        return 2
+    metrics = evaluate(config, clips, dataset.noise, StreamSpec(minutes=minutes, seed=seed), out)
+    print(markdown(metrics))
+    print(f"\n(records, stream and truth in {out})")
+    return 0
