@@ -28,16 +28,18 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
 from handd import data, wavfile
 from handd.classifier import LABELS
-from handd.config import Config, load_config
 from handd.features import SAMPLE_RATE
 from handd.logs import Emitter, Record
+
+if TYPE_CHECKING:
+    from handd.config import Config
 
 COMMANDS = tuple(label for label in LABELS if label != "unknown")
 MATCH_AFTER_END_S = 1.5
@@ -285,6 +287,8 @@ def _pct(value: float | None) -> str:
 
 
 def main(folder: Path, config_path: Path | None, minutes: float, split: str, seed: int, out: Path) -> int:
+    from handd.config import load_config
+
     config = load_config(config_path)
     dataset = data.load_folder(folder)
     clips = dataset.select(split)  # type: ignore[arg-type]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+import warnings
 import wave
 from pathlib import Path
 
@@ -34,7 +35,9 @@ def read_native(path: str | Path) -> tuple[Float64Array, int]:
     from scipy.io import wavfile
 
     try:
-        rate, data = wavfile.read(p)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", wavfile.WavFileWarning)  # extra RIFF chunks (LIST, fact) are fine
+            rate, data = wavfile.read(p)
     except (ValueError, EOFError, OSError, IndexError, struct.error) as error:  # scipy on bad RIFF data
         raise AudioError(name, f"not a readable WAV file ({error})") from error
     if rate <= 0:
