@@ -1,0 +1,251 @@
+"""LTC2605: 16-bit octal I2C DAC. Framing, the `I2CBus` protocol, the smbus2 bus, and a protocol-level fake.
+
+Datasheet (LTC2605/LTC2615/LTC2625, "Write Word Protocol", Figure 2 and Table 1): after the 7-bit address
+the master sends three bytes, ``[C3..C0 A3..A0] [D15..D8] [D7..D0]``: a 4-bit command, a 4-bit DAC address
+(0x0-0x7 = DAC A-H, 0xF = all), then the code MSB first. Commands:
+
+    0x0 write input register n         0x3 write to and update (power up) n
+    0x1 update (power up) DAC n        0x4 power down n (output high impedance, pulled to ground by 90k)
+    0x2 write input n, update all      0xF no operation
+
+An update copies the input register into the DAC register (the output) and powers the channel up; power-down
+leaves both registers as they were. The part answers its pin-strapped address (0x41 with CA0-CA2 floating)
+and the global address 0x73. An SMBus word write sends its word little-endian, which puts the LSB first:
+wrong for this part, so only raw I2C writes of the three bytes are used.
+"""
+
+from __future__ import annotations
+
+import errno as errno_codes
+import random
+import threading
+from collections.abc import Callable
+from types import TracebackType
+from typing import Any, Protocol
+
+from handd.errors import I2CError
+
+DEFAULT_ADDRESS = 0x41
+GLOBAL_ADDRESS = 0x73
+CHANNELS = "ABCDEFGH"
+ALL = 0xF
+CODE_MAX = 0xFFFF
+
+WRITE_INPUT = 0x0
+UPDATE = 0x1
+WRITE_INPUT_UPDATE_ALL = 0x2
+WRITE_UPDATE = 0x3
+POWER_DOWN = 0x4
+NO_OP = 0xF
+COMMANDS = frozenset({WRITE_INPUT, UPDATE, WRITE_INPUT_UPDATE_ALL, WRITE_UPDATE, POWER_DOWN, NO_OP})
+
+EREMOTEIO = errno_codes.EREMOTEIO  # 121: what Linux i2c adapters return for a missing ACK
+
+Emit = Callable[[dict[str, Any]], None]
+
+
+def frame(command: int, channel: int, code: int = 0) -> bytes:
+    """The three bytes of one LTC2605 input word: ``[command << 4 | channel, code >> 8, code & 0xFF]``."""
+    if command not in COMMANDS:
+        raise ValueError(f"LTC2605 command 0x{command:x} is not one of {sorted(COMMANDS)}")
+    if not (0 <= channel < len(CHANNELS) or channel == ALL):
+        raise ValueError(f"LTC2605 channel {channel} is not 0..7 (A..H) or 0xF (all)")
+    if not 0 <= code <= CODE_MAX:
+        raise ValueError(f"LTC2605 code {code} is not 0..65535")
+    return bytes((command << 4 | channel, code >> 8, code & 0xFF))
+
+
+def decode(data: bytes) -> tuple[int, int, int]:
+    """(command, channel, code) of a three-byte input word."""
+    if len(data) != 3:
+        raise ValueError(f"an LTC2605 input word is 3 bytes, got {len(data)}")
+    return data[0] >> 4, data[0] & 0xF, data[1] << 8 | data[2]
+
+
+class I2CBus(Protocol):
+    """An I2C master.
+
+    A bus may also have ``blocking = False`` (the fake does): its writes return at once, so the actuator calls
+    them on the event loop instead of in a thread. Without the attribute a bus counts as blocking.
+    """
+
+    def write_block(self, address: int, command: int, data: bytes) -> None:
+        """One I2C write transaction of ``[command, *data]`` to the 7-bit ``address``; I2CError on failure."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class SMBusI2C:
+    """/dev/i2c-N through smbus2; raw I2C writes (``i2c_rdwr``), never SMBus word writes."""
+
+    blocking = True
+
+    def __init__(self, bus_number: int) -> None:
+        import smbus2  # imported here: only the real hardware path needs it
+
+        self.bus_number = bus_number
+        self._i2c_msg = smbus2.i2c_msg
+        try:
+            self._bus: Any = smbus2.SMBus(bus_number)
+        except OSError as error:
+            raise I2CError(
+                "open", 0, error.errno, f"cannot open /dev/i2c-{bus_number}: {error.strerror or error}"
+            ) from error
+
+    def write_block(self, address: int, command: int, data: bytes) -> None:
+        message = self._i2c_msg.write(address, bytes((command, *data)))
+        try:
+            self._bus.i2c_rdwr(message)
+        except OSError as error:
+            raise I2CError(
+                "write", address, error.errno, f"/dev/i2c-{self.bus_number}: {error.strerror or error}"
+            ) from error
+
+    def close(self) -> None:
+        self._bus.close()
+
+    def __enter__(self) -> SMBusI2C:
+        return self
+
+    def __exit__(
+        self, kind: type[BaseException] | None, value: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+class FakeLTC2605:
+    """A bus with one LTC2605 on it, at the protocol level: it decodes every frame and keeps the registers.
+
+    A transfer that a real part would not acknowledge (another address, not exactly three bytes, and, stricter
+    than the part, a reserved command or DAC address) raises `I2CError` with errno 121, as a NACK does.
+    Every value that reaches a DAC output is reported as ``{"event": "dac", "channel": "A".."H",
+    "code": c, "audio_t": clock()}``: each channel a command names (or all, for 0xF), plus channels an
+    update-all changes. Power-down reports code 0 with ``"power_down": True`` (the pin is pulled to ground).
+
+    Fault injection: `fail_next(n)` fails the next n writes; ``fail_probability`` fails writes at random
+    (seeded); `kill()` makes the part stop answering until `revive()`. A failed write changes nothing.
+    """
+
+    blocking = False  # in memory: the actuator calls it on the loop, which keeps replay deterministic
+
+    def __init__(
+        self,
+        address: int = DEFAULT_ADDRESS,
+        clock: Callable[[], float] = lambda: 0.0,
+        emit: Emit | None = None,
+        *,
+        fail_probability: float = 0.0,
+        seed: int = 0,
+    ) -> None:
+        self.address = address
+        self.clock = clock
+        self.emit: Emit = emit or (lambda record: None)
+        self.fail_probability = fail_probability
+        self._random = random.Random(seed)
+        self._fail_next = 0
+        self._fail_errno = EREMOTEIO
+        self._dead = False
+        self._closed = False
+        self._lock = threading.Lock()
+        self.input_codes = [0] * len(CHANNELS)
+        self.dac_codes = [0] * len(CHANNELS)  # power-on reset: zero scale
+        self.powered = [True] * len(CHANNELS)
+        self.frames: list[bytes] = []
+        """Every three-byte word the part accepted, in order."""
+        self.failed_writes = 0
+
+    @property
+    def outputs(self) -> list[int]:
+        """What each output is driving: the DAC register, or 0 while powered down."""
+        return [code if on else 0 for code, on in zip(self.dac_codes, self.powered, strict=True)]
+
+    @property
+    def dead(self) -> bool:
+        return self._dead
+
+    def fail_next(self, count: int, errno: int = EREMOTEIO) -> None:
+        """The next ``count`` writes fail with ``errno``."""
+        self._fail_next = count
+        self._fail_errno = errno
+
+    def kill(self) -> None:
+        """The part stops acknowledging (unplugged, brown-out) until `revive`."""
+        self._dead = True
+
+    def revive(self) -> None:
+        """The part answers again, with its registers as they were (it kept power)."""
+        self._dead = False
+
+    def write_block(self, address: int, command: int, data: bytes) -> None:
+        with self._lock:
+            word = bytes((command, *data))
+            self._check(address, word)
+            cmd, channel, code = decode(word)
+            self.frames.append(word)
+            self._execute(cmd, channel, code)
+
+    def close(self) -> None:
+        self._closed = True
+
+    def _nack(self, address: int, message: str, errno: int = EREMOTEIO) -> None:
+        self.failed_writes += 1
+        raise I2CError("write", address, errno, message)
+
+    def _check(self, address: int, word: bytes) -> None:
+        if self._closed:
+            self._nack(address, "bus closed", errno_codes.EBADF)
+        if address not in (self.address, GLOBAL_ADDRESS):
+            self._nack(address, "no device answers (NACK)")
+        if self._dead:
+            self._nack(address, "device does not answer (NACK)")
+        if self._fail_next > 0:
+            self._fail_next -= 1
+            self._nack(address, "injected failure", self._fail_errno)
+        if self.fail_probability > 0.0 and self._random.random() < self.fail_probability:
+            self._nack(address, "injected random failure", self._fail_errno)
+        if len(word) != 3:
+            self._nack(address, f"an input word is 3 bytes, got {len(word)} (NACK)")
+        cmd, channel = word[0] >> 4, word[0] & 0xF
+        if cmd not in COMMANDS:
+            self._nack(address, f"reserved command 0x{cmd:x} (NACK)")
+        if cmd != NO_OP and not (channel < len(CHANNELS) or channel == ALL):
+            self._nack(address, f"reserved DAC address 0x{channel:x} (NACK)")
+
+    def _execute(self, cmd: int, channel: int, code: int) -> None:
+        named = range(len(CHANNELS)) if channel == ALL else (channel,)
+        if cmd in (WRITE_INPUT, WRITE_INPUT_UPDATE_ALL, WRITE_UPDATE):
+            for n in named:
+                self.input_codes[n] = code
+        if cmd in (UPDATE, WRITE_UPDATE):
+            self._latch(named, named)
+        elif cmd == WRITE_INPUT_UPDATE_ALL:
+            self._latch(range(len(CHANNELS)), named)
+        elif cmd == POWER_DOWN:
+            for n in named:
+                if self.powered[n]:
+                    self.powered[n] = False
+                    self.emit(
+                        {
+                            "event": "dac",
+                            "channel": CHANNELS[n],
+                            "code": 0,
+                            "audio_t": self.clock(),
+                            "power_down": True,
+                        }
+                    )
+
+    def _latch(self, channels: range | tuple[int, ...], named: range | tuple[int, ...]) -> None:
+        for n in channels:
+            before = self.outputs[n]
+            self.dac_codes[n] = self.input_codes[n]
+            self.powered[n] = True
+            if n in named or self.outputs[n] != before:
+                self.emit(
+                    {
+                        "event": "dac",
+                        "channel": CHANNELS[n],
+                        "code": self.dac_codes[n],
+                        "audio_t": self.clock(),
+                    }
+                )
