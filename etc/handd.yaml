@@ -1,0 +1,129 @@
+# /etc/handd/handd.yaml: the installed configuration of handd (`handd run` reads it; systemd starts it).
+#
+# Every key is optional: a missing key takes the default shown here. Unknown keys and out-of-range values
+# stop the daemon at start with a message naming the key (`journalctl -u handd`), before anything moves.
+# Units are in the names: _s seconds, _hz hertz, _db decibels, v_ volts, _c degrees Celsius.
+# After an edit: `sudo systemctl restart handd`, then `handctl status`.
+
+audio:
+  # microphone (PyAudio, a USB microphone) or wav (a recording, for tests and demos)
+  source: microphone
+  capture:
+    # input device: default, a device index, or part of its name as `arecord -L` / PyAudio lists it
+    # (for example "USB"); an exact name wins over a partial one
+    device: default
+    # rate to open the device at, Hz (0 = the device's default); 44.1/48 kHz is resampled to 16 kHz
+    device_rate_hz: 0
+    # channels to open (0 = mono if the device offers it, else stereo, mixed down)
+    channels: 0
+    # samples per chunk handed to the pipeline, at 16 kHz (1600 = 100 ms)
+    chunk_samples: 1600
+    # chunks the capture queue holds before the oldest is dropped (counted as overruns in `handctl status`)
+    queue_chunks: 50
+    # a device that fails or vanishes is reopened after retry_initial_s, doubling up to retry_max_s
+    retry_initial_s: 0.5
+    retry_max_s: 10.0
+    # wall-clock seconds without audio after which the device is reopened
+    stall_timeout_s: 2.0
+
+model:
+  # the keyword model; its .json sidecar (labels, feature parameters, sha256) must sit beside it
+  path: /opt/handd/share/handd/models/kws.tflite
+  # TFLite interpreter threads (1 is enough: about a millisecond per utterance)
+  threads: 1
+  # XNNPACK delegate; measured slower than the built-in int8 kernels (see bench/results/REPORT.md)
+  xnnpack: false
+
+trigger:
+  # speech starts this far above the adaptive noise floor, dB (raise it in a loud place)
+  margin_db: 9.0
+  # frames quieter than this are never speech, dBFS
+  min_level_dbfs: -60.0
+  # quiet 10 ms frames that end an utterance (each adds 10 ms of latency)
+  hangover_frames: 12
+  # shorter sounds are ignored, s
+  min_speech_s: 0.1
+  # a sound this long is classified at once; the rest of it is ignored, s
+  max_speech_s: 1.5
+
+decision:
+  # minimum confidence (top-1 probability) for a word to become a command, 0-1
+  threshold: 0.7
+  # per-word thresholds replacing `threshold`, for example {zero: 0.8}
+  word_thresholds: {}
+  # seconds after an accepted word during which other words are rejected (`off` always gets through)
+  refractory_s: 1.0
+
+gestures:
+  # word -> [thumb, index, middle, ring, little]; 1 = full contraction, 0 = relaxed.
+  # The digit is the number of extended fingers.
+  poses:
+    zero: [1, 1, 1, 1, 1]
+    one: [1, 0, 1, 1, 1]
+    two: [1, 0, 0, 1, 1]
+    three: [1, 0, 0, 0, 1]
+    four: [1, 0, 0, 0, 0]
+    five: [0, 0, 0, 0, 0]
+  # state at start-up: disarmed (say "on" first), armed, or stopped (nothing moves until `handctl arm`)
+  start_state: disarmed
+  # "off" relaxes every finger and disarms (false: "off" only relaxes)
+  off_disarms: true
+
+controller:
+  # One entry per DAC channel in use. v_full_scale is the channel's hardware full scale (set by the board's
+  # gain resistors, 3.3-15.8 V); v_max the software limit at full contraction. The thermal guard estimates
+  # each actuator's temperature from the commanded power (first order: resistance_ohm,
+  # thermal_resistance_k_per_w, time_constant_s) and cuts the drive back within cutback_margin_c of limit_c;
+  # no channel is driven longer than max_on_s without a cooldown_s rest.
+  # Defaults: a twisted-coiled nylon muscle, 24 ohm, 9 V (0.375 A, 3.4 W), nylon softens above ~120 C.
+  channels:
+    - {name: A, finger: thumb, v_full_scale: 12.0, v_max: 9.0, resistance_ohm: 24.0,
+       thermal_resistance_k_per_w: 30.0, time_constant_s: 15.0, limit_c: 110.0, cutback_margin_c: 15.0,
+       max_on_s: 120.0, cooldown_s: 30.0}
+    - {name: B, finger: index, v_full_scale: 12.0, v_max: 9.0, resistance_ohm: 24.0,
+       thermal_resistance_k_per_w: 30.0, time_constant_s: 15.0, limit_c: 110.0, cutback_margin_c: 15.0,
+       max_on_s: 120.0, cooldown_s: 30.0}
+    - {name: C, finger: middle, v_full_scale: 12.0, v_max: 9.0, resistance_ohm: 24.0,
+       thermal_resistance_k_per_w: 30.0, time_constant_s: 15.0, limit_c: 110.0, cutback_margin_c: 15.0,
+       max_on_s: 120.0, cooldown_s: 30.0}
+    - {name: D, finger: ring, v_full_scale: 12.0, v_max: 9.0, resistance_ohm: 24.0,
+       thermal_resistance_k_per_w: 30.0, time_constant_s: 15.0, limit_c: 110.0, cutback_margin_c: 15.0,
+       max_on_s: 120.0, cooldown_s: 30.0}
+    - {name: E, finger: little, v_full_scale: 12.0, v_max: 9.0, resistance_ohm: 24.0,
+       thermal_resistance_k_per_w: 30.0, time_constant_s: 15.0, limit_c: 110.0, cutback_margin_c: 15.0,
+       max_on_s: 120.0, cooldown_s: 30.0}
+  # fastest rise of a channel's drive, V/s (relaxing is never slowed)
+  slew_v_per_s: 20.0
+  # temperature the thermal estimate starts from, C
+  ambient_c: 25.0
+
+hardware:
+  # ltc2605: the DAC board through smbus2 on /dev/i2c-<actuator.i2c_bus>; simulated: the in-package fake
+  driver: ltc2605
+
+actuator:
+  # the I2C bus of the DAC board (N of /dev/i2c-N) and its 7-bit address (0x41: CA0-CA2 floating)
+  i2c_bus: 1
+  address: 0x41
+  # shortest time between two DAC updates, s
+  min_interval_s: 0.02
+  # I2C errors are retried with a doubling backoff; after fault_after_failures in a row the hand goes to
+  # `fault` (relaxed; `handctl status` shows it) until the bus answers again and `handctl` clears it
+  retry_backoff_s: 0.05
+  retry_backoff_max_s: 1.0
+  fault_after_failures: 5
+  # time allowed to relax every channel at shutdown, s
+  relax_deadline_s: 1.0
+
+control:
+  # the handctl socket (systemd's RuntimeDirectory=handd makes /run/handd)
+  socket_path: /run/handd/control.sock
+  # who may connect besides root and the handd user: user ids, and group ids (members of group handd
+  # are allowed by the socket's mode 0660 and by listing the group's id here)
+  allowed_uids: []
+  allowed_gids: []
+  socket_mode: 0660
+
+log:
+  # auto: JSON lines unless stdout is a terminal (journald keeps them); json; console
+  format: auto
