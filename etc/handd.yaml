@@ -118,8 +118,8 @@ actuator:
 control:
   # the handctl socket (systemd's RuntimeDirectory=handd makes /run/handd)
   socket_path: /run/handd/control.sock
-  # who may connect besides root and the handd user: user ids, and group ids (members of group handd
-  # are allowed by the socket's mode 0660 and by listing the group's id here)
+  # who may connect: root, the handd user and members of group handd always (SO_PEERCRED and the peer's
+  # supplementary groups are checked); list other user or group ids here
   allowed_uids: []
   allowed_gids: []
   socket_mode: 0660

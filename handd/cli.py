@@ -37,6 +37,10 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--socket", type=Path, default=None, help="control socket path (overrides the config)")
     run.set_defaults(func=_run)
 
+    relax = sub.add_parser("relax", help="every DAC channel to 0 V now, without the daemon (ExecStopPost)")
+    relax.add_argument("--config", type=Path, default=None)
+    relax.set_defaults(func=_relax)
+
     replay = sub.add_parser("replay", help="the whole pipeline over a recording, simulated hand, JSON on stdout")
     replay.add_argument("wav", type=Path)
     replay.add_argument("--config", type=Path, default=None)
@@ -83,6 +87,12 @@ def _run(args: argparse.Namespace) -> int:
     from handd import daemon
 
     return daemon.main_run(args.config, args.socket)
+
+
+def _relax(args: argparse.Namespace) -> int:
+    from handd import daemon
+
+    return daemon.main_relax(args.config)
 
 
 def _replay(args: argparse.Namespace) -> int:

@@ -101,11 +101,16 @@ class Pipeline:
                 clock.now,
                 emit,
                 model_name=Path(config.model.path).stem,
+                watch_queue=config.control.watch_queue,
             )
             hand.overruns = lambda: self.source.dropped
+            emit.add_listener(hand.watchers.publish)
             if self.socket_path is not None:
                 server = ControlServer(
-                    dataclasses.replace(config.control, socket_path=str(self.socket_path)), hand, emit
+                    dataclasses.replace(config.control, socket_path=str(self.socket_path)),
+                    hand,
+                    emit,
+                    on_internal_error=lambda error: hand.fault(f"internal error: {error!r}") if hand else None,
                 )
                 await server.start()
             emit({"event": "ready", "model": str(config.model.path), "state": hand.gestures.state})
@@ -114,7 +119,7 @@ class Pipeline:
             async with asyncio.TaskGroup() as group:
                 group.create_task(actuator.run(), name="actuator")
                 group.create_task(self._listen(model, hand, actuator, stop), name="recognizer")
-                group.create_task(_stop_on(stop), name="shutdown")
+                group.create_task(_stop_on(stop, hand), name="shutdown")
         except* _Shutdown:
             pass
         except* HanddError as errors:
@@ -129,7 +134,7 @@ class Pipeline:
             self.notifier.stopping()
             with contextlib.suppress(Exception):
                 self.source.close()
-            if hand is not None:
+            if hand is not None and any(hand.pose):
                 hand.relax("shutdown")
             await actuator.relax_and_close(RELAX_DEADLINE_S)
             if server is not None:
@@ -194,8 +199,9 @@ def _request_stop(stop: asyncio.Event, emit: logs.Emitter, signum: int) -> None:
     stop.set()
 
 
-async def _stop_on(stop: asyncio.Event) -> None:
+async def _stop_on(stop: asyncio.Event, hand: Hand) -> None:
     await stop.wait()
+    hand.relax("shutdown")  # the record comes first; the actuator's own shutdown then writes the zeros
     raise _Shutdown
 
 
@@ -271,3 +277,29 @@ def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> 
     bus = open_bus(config, clock.now, emit)
     pipeline = Pipeline(config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock)
     return asyncio.run(pipeline.run())
+
+
+def main_relax(config_path: Path | None) -> int:
+    """`handd relax`: every DAC channel to code 0 at once, without the daemon (systemd's ExecStopPost).
+
+    Closes the gap when the daemon was killed without its own shutdown (SIGKILL by the watchdog, the OOM
+    killer): the board would otherwise hold its last codes until the next start relaxes it.
+    """
+    from handd.ltc2605 import ALL, WRITE_UPDATE, frame
+
+    logs.configure()
+    emit = logs.Emitter()
+    try:
+        config = load_config(config_path or DEFAULT_CONFIG)
+        bus = open_bus(config, lambda: 0.0, emit)
+        try:
+            relax = frame(WRITE_UPDATE, ALL, 0)
+            bus.write_block(config.actuator.address, relax[0], relax[1:])
+        finally:
+            bus.close()
+    except HanddError as error:
+        emit({"event": "relax_failed", **error.context()})
+        print(f"handd relax: {error}", file=sys.stderr)
+        return EXIT_ERROR
+    emit({"event": "relaxed", "address": config.actuator.address})
+    return EXIT_OK

@@ -7,12 +7,14 @@
 from __future__ import annotations
 
 import collections
+import contextlib
 import math
 import time
 from collections.abc import Callable
 from typing import Any
 
 from handd.actuator import Actuator
+from handd.control import Broadcast, Subscription
 from handd.controller import Controller
 from handd.errors import ControlError
 from handd.gestures import GestureMachine, GestureResult
@@ -34,6 +36,7 @@ class Hand:
         clock: Clock,
         emit: Callable[[Record], None],
         model_name: str = "",
+        watch_queue: int = 256,
     ) -> None:
         self.gestures = gestures
         self.controller = controller
@@ -47,6 +50,8 @@ class Hand:
         self.history: collections.deque[dict[str, Any]] = collections.deque(maxlen=HISTORY)
         self.counters = {"utterances": 0, "commands": 0, "rejected": 0, "gestures": 0}
         self.overruns: Callable[[], int] = lambda: 0
+        self.watchers = Broadcast(watch_queue)
+        """Every record the daemon emits reaches `handctl watch` through this (the daemon adds it as a listener)."""
 
     # voice
     def command(self, word: str, confidence: float, audio_t: float) -> GestureResult:
@@ -96,6 +101,9 @@ class Hand:
         self.emit({"event": "gesture", "word": source, "pose": list(self.pose), "audio_t": round(now, 3)})
 
     # control socket
+    def subscribe(self) -> contextlib.AbstractAsyncContextManager[Subscription]:
+        return self.watchers.subscribe()
+
     def status(self) -> dict[str, Any]:
         controller = self.controller.status()
         actuator = self.actuator.status()

@@ -38,7 +38,8 @@ def configure(json_output: bool | None = None, stream: TextIO | None = None) -> 
 
 
 def _dumps(obj: Any, **kwargs: Any) -> str:
-    return json.dumps(obj, default=str, separators=(", ", ": "), **kwargs)
+    kwargs.setdefault("default", str)  # numpy scalars, paths
+    return json.dumps(obj, **kwargs)
 
 
 _WARNINGS = {"i2c_error", "fault", "thermal_cutback", "ontime_limit", "overrun", "capture_retry", "refused"}

@@ -1,0 +1,545 @@
+"""handctl: see and override what the hand does, through handd's control socket.
+
+  handctl status [--json]      state, pose, channels (volts, codes, temperature), last words, counters
+  handctl watch                a live view on a terminal; JSON lines (one record each) otherwise
+  handctl override POSE        hold a pose: a word from the pose table (three) or five numbers
+                               thumb,index,middle,ring,little in 0..1 (1,0,0,1,1); voice is ignored
+  handctl release              end the override (relaxes)
+  handctl arm | disarm         number words move the hand | are ignored; arm also ends an emergency stop
+  handctl stop                 emergency stop: relax every finger and latch until `handctl arm`
+  handctl clear-fault | thermal | history | ping
+
+The socket is --socket, else $HANDD_SOCKET, else /run/handd/control.sock. Using it needs membership in the
+group handd (or root).
+
+exit codes:
+  0  done
+  1  the daemon refused the request; its reason is printed
+  2  usage error (unknown command, a malformed POSE)
+  3  the daemon is not reachable: no socket, nobody listening, no reply, or it went away
+  4  permission denied: the socket's file mode, or the daemon's check of who you are
+  5  the daemon's reply is not the control protocol
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import errno
+import json
+import math
+import os
+import socket
+import sys
+import textwrap
+import time
+from collections.abc import Iterator, Sequence
+from typing import Any, TextIO
+
+from handd.control import parse_pose
+from handd.errors import ControlError
+from handd.gestures import FINGERS
+
+DEFAULT_SOCKET = "/run/handd/control.sock"
+EXIT_OK = 0
+EXIT_REFUSED = 1
+EXIT_USAGE = 2
+EXIT_UNREACHABLE = 3
+EXIT_PERMISSION = 4
+EXIT_PROTOCOL = 5
+PERMISSION_HINT = "join the group handd (sudo usermod -aG handd $USER, then log in again) or use sudo"
+REDRAW_EVERY_S = 0.1
+
+
+class CtlError(Exception):
+    """Why handctl gives up, with the exit code that says so."""
+
+    def __init__(self, exit_code: int, message: str) -> None:
+        self.exit_code = exit_code
+        super().__init__(message)
+
+
+# ----------------------------------------------------------------------------------------------- talking
+
+
+class Connection:
+    """One connection to the control socket: NDJSON requests out, replies and records in."""
+
+    def __init__(self, path: str, timeout_s: float) -> None:
+        self.path = path
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.sock.settimeout(timeout_s)
+        try:
+            self.sock.connect(path)
+        except OSError as error:
+            self.sock.close()
+            raise connect_error(path, error) from None
+        self._buffer = b""
+
+    def send(self, request: dict[str, Any]) -> None:
+        # A refused peer may be answered and closed on before its request is out: read the answer anyway.
+        with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+            self.sock.sendall(json.dumps(request).encode() + b"\n")
+
+    def receive(self) -> dict[str, Any] | None:
+        """The next JSON line; None on a timeout (the socket's); CtlError when the daemon went away."""
+        while b"\n" not in self._buffer:
+            try:
+                chunk = self.sock.recv(65536)
+            except TimeoutError:
+                return None
+            except OSError as error:
+                raise CtlError(EXIT_UNREACHABLE, f"lost the connection to handd: {error.strerror}") from None
+            if not chunk:
+                raise CtlError(EXIT_UNREACHABLE, "handd closed the connection")
+            self._buffer += chunk
+        line, self._buffer = self._buffer.split(b"\n", 1)
+        try:
+            reply = json.loads(line)
+        except ValueError:
+            raise CtlError(EXIT_PROTOCOL, f"handd sent something that is not JSON: {line[:80]!r}") from None
+        if not isinstance(reply, dict):
+            raise CtlError(EXIT_PROTOCOL, f"handd sent {type(reply).__name__}, not an object")
+        return reply
+
+    def ask(self, request: dict[str, Any]) -> dict[str, Any]:
+        """Send one request; its reply when ok, CtlError with the daemon's reason when refused."""
+        self.send(request)
+        reply = self.receive()
+        if reply is None:
+            raise CtlError(EXIT_UNREACHABLE, f"no reply from handd on {self.path}")
+        return check_reply(reply)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def connect_error(path: str, error: OSError) -> CtlError:
+    """A connect() failure as a person reads it, and the exit code for scripts."""
+    if error.errno in (errno.EACCES, errno.EPERM):
+        return CtlError(EXIT_PERMISSION, f"permission denied on {path}: {PERMISSION_HINT}")
+    if error.errno == errno.ENOENT:
+        return CtlError(
+            EXIT_UNREACHABLE, f"no control socket at {path}: is handd running? (systemctl status handd)"
+        )
+    if error.errno == errno.ECONNREFUSED:
+        return CtlError(EXIT_UNREACHABLE, f"nobody is listening on {path}: handd is not running")
+    if isinstance(error, TimeoutError):
+        return CtlError(EXIT_UNREACHABLE, f"handd did not accept the connection on {path}")
+    return CtlError(EXIT_UNREACHABLE, f"cannot connect to {path}: {error.strerror or error}")
+
+
+def check_reply(reply: dict[str, Any]) -> dict[str, Any]:
+    ok = reply.get("ok")
+    if ok is True:
+        return reply
+    if ok is not False:
+        raise CtlError(EXIT_PROTOCOL, f"handd's reply has no ok field: {json.dumps(reply)[:120]}")
+    code = str(reply.get("error", "error"))
+    message = str(reply.get("message", "")) or code
+    if code == "permission_denied":
+        raise CtlError(EXIT_PERMISSION, f"handd refused: {message}: {PERMISSION_HINT}")
+    raise CtlError(
+        EXIT_REFUSED,
+        f"handd refused: {message}" if code == "refused" else f"handd refused ({code}): {message}",
+    )
+
+
+def parse_pose_arg(text: str) -> str | list[float]:
+    """POSE on the command line: a word (``three``) or five comma-separated numbers (``1,0,0,1,1``)."""
+    text = text.strip()
+    if "," not in text and not text[:1].isdigit():
+        value: Any = text
+    else:
+        try:
+            value = [float(part) for part in text.split(",")]
+        except ValueError:
+            raise CtlError(EXIT_USAGE, f"POSE {text!r}: numbers must look like 1,0,0,0.5,1") from None
+    try:
+        pose = parse_pose(value)
+    except ControlError as error:
+        raise CtlError(EXIT_USAGE, f"POSE {text!r}: {error}") from None
+    return pose if isinstance(pose, str) else list(pose)
+
+
+# ----------------------------------------------------------------------------------------------- display
+
+
+def _bar(fraction: float, width: int, unicode: bool) -> str:
+    fraction = min(max(fraction, 0.0), 1.0) if math.isfinite(fraction) else 0.0
+    full = round(fraction * width)
+    on, off = ("█", "·") if unicode else ("#", ".")
+    return on * full + off * (width - full)
+
+
+def _number(value: Any) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    return float(value) if math.isfinite(value) else None
+
+
+def _first(mapping: dict[str, Any], *keys: str) -> Any:
+    for key in keys:
+        if key in mapping:
+            return mapping[key]
+    return None
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(seconds)
+    days, seconds = divmod(seconds, 86400)
+    hours, seconds = divmod(seconds, 3600)
+    minutes, seconds = divmod(seconds, 60)
+    if days:
+        return f"{days}d {hours:02d}h {minutes:02d}m"
+    if hours:
+        return f"{hours}h {minutes:02d}m {seconds:02d}s"
+    return f"{minutes}m {seconds:02d}s" if minutes else f"{seconds}s"
+
+
+def _compact(value: Any, limit: int = 100) -> str:
+    text = value if isinstance(value, str) else json.dumps(value, default=str, separators=(",", ":"))
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _word(entry: Any) -> str:
+    if not isinstance(entry, dict):
+        return _compact(entry, 30)
+    word = str(entry.get("word", "?"))
+    confidence = _number(entry.get("confidence"))
+    return f"{word} {confidence:.0%}" if confidence is not None else word
+
+
+SHOWN = {"state", "pose", "last_command", "history", "channels", "counters", "uptime_s", "model", "audio_t"}
+
+
+def format_status(status: dict[str, Any], unicode: bool = True) -> str:
+    """The status object for a person. Every key is shown; the known ones laid out, the rest as JSON."""
+    lines = []
+    head = [f"handd: {status.get('state', '?')}"]
+    if status.get("model"):
+        head.append(f"model {status['model']}")
+    uptime = _number(status.get("uptime_s"))
+    if uptime is not None:
+        head.append(f"up {_duration(uptime)}")
+    audio_t = _number(status.get("audio_t"))
+    if audio_t is not None:
+        head.append(f"stream {audio_t:.1f} s")
+    lines.append("   ".join(head))
+
+    pose = status.get("pose")
+    if isinstance(pose, list | tuple) and pose:
+        for i, value in enumerate(pose):
+            name = FINGERS[i] if i < len(FINGERS) else f"finger {i}"
+            number = _number(value)
+            label = "pose" if i == 0 else ""
+            if number is None:
+                lines.append(f"{label:<9}{name:<7} {_compact(value, 20)}")
+            else:
+                lines.append(f"{label:<9}{name:<7} {_bar(number, 10, unicode)} {number:4.0%}")
+    elif "pose" in status:
+        lines.append(f"{'pose':<9}{_compact(pose)}")
+
+    last = status.get("last_command")
+    if isinstance(last, dict):
+        at = _number(last.get("audio_t"))
+        lines.append(f"{'last':<9}{_word(last)}" + (f" at {at:.1f} s" if at is not None else ""))
+    elif "last_command" in status:
+        lines.append(f"{'last':<9}{'-' if last is None else _compact(last)}")
+
+    history = status.get("history")
+    if isinstance(history, list) and history:
+        lines.append(f"{'heard':<9}" + ", ".join(_word(entry) for entry in history[-8:]) + "  (newest last)")
+
+    channels = status.get("channels")
+    if isinstance(channels, list) and channels:
+        lines.append(f"{'channel':<9}{'finger':<8}{'code':>6}{'volts':>9}  temperature")
+        for channel in channels:
+            lines.append(_format_channel(channel, unicode))
+
+    for key, value in status.items():
+        if key == "counters" or key not in SHOWN:
+            lines.extend(_labelled(key, value))
+    return "\n".join(lines)
+
+
+def _labelled(label: str, value: Any, width: int = 110) -> list[str]:
+    """``label`` and a value; a mapping as ``key value`` pairs wrapped under the label."""
+    if not isinstance(value, dict):
+        return [f"{label:<9}{_compact(value)}"]
+    parts = [f"{str(key).replace('_', ' ')} {_compact(item, 40)}" for key, item in value.items()]
+    lines = textwrap.wrap(", ".join(parts), width=width - 9) or [""]
+    return [f"{label if i == 0 else '':<9}{line}" for i, line in enumerate(lines)]
+
+
+def _format_channel(channel: Any, unicode: bool) -> str:
+    if not isinstance(channel, dict):
+        return f"{'':<9}{_compact(channel)}"
+    name = str(_first(channel, "name", "channel") or "?")
+    finger = str(channel.get("finger") or "-")
+    code = _first(channel, "code")
+    volts = _number(_first(channel, "volts", "out_v"))
+    temp = _number(_first(channel, "temp_c", "temperature_c"))
+    limit = _number(_first(channel, "limit_c", "temp_limit_c")) or 80.0
+    ambient = _number(channel.get("ambient_c")) or 25.0
+    code_text = str(code) if isinstance(code, int) else "-"
+    volts_text = f"{volts:.2f} V" if volts is not None else "-"
+    text = f"{name:<9}{finger:<8}{code_text:>6}{volts_text:>9}  "
+    if temp is not None:
+        span = max(limit - ambient, 1.0)
+        text += f"{temp:5.1f} °C {_bar((temp - ambient) / span, 8, unicode)} limit {limit:.0f} °C"
+    else:
+        text += "-"
+    flags = [flag.replace("cutback", "cut back") for flag in ("cutback", "cooldown") if channel.get(flag)]
+    return text + (f"  {', '.join(flags)}" if flags else "")
+
+
+def _event_line(record: dict[str, Any]) -> str:
+    event = str(record.get("event"))
+    if event == "utterance":
+        heard = f"heard {record.get('label', '?')}"
+        confidence = _number(record.get("confidence"))
+        if confidence is not None:
+            heard += f" {confidence:.0%}"
+        if record.get("word"):
+            return f"{heard} -> {record['word']}"
+        return heard + (f", rejected ({record['rejected']})" if record.get("rejected") else "")
+    details = {k: v for k, v in record.items() if k not in ("event", "audio_t", "ts", "level")}
+    return f"{event} {_compact(details, 70)}"
+
+
+class LiveView:
+    """What `handctl watch` shows on a terminal: the last status snapshot, updated by each record."""
+
+    def __init__(self, unicode: bool = True) -> None:
+        self.status: dict[str, Any] = {}
+        self.events: list[str] = []
+        self.dropped = 0
+        self.unicode = unicode
+
+    def update(self, record: dict[str, Any]) -> None:
+        event = record.get("event")
+        if event == "status" and isinstance(record.get("status"), dict):
+            self.status = dict(record["status"])
+            return
+        if event == "command":
+            entry = {k: record[k] for k in ("word", "confidence", "audio_t") if k in record}
+            self.status["last_command"] = entry
+            history = self.status.get("history")
+            self.status["history"] = [*(history if isinstance(history, list) else []), entry][-10:]
+        elif event == "gesture" and isinstance(record.get("pose"), list):
+            self.status["pose"] = record["pose"]
+        elif event == "dac":
+            self._update_channel(record)
+        elif event == "watch_dropped":
+            self.dropped = int(_number(record.get("dropped_total")) or self.dropped + 1)
+        if isinstance(record.get("state"), str) and event in (
+            "gesture",
+            "state",
+            "control",
+            "fault",
+            "refused",
+        ):
+            self.status["state"] = record["state"]
+        if event not in ("dac", "status", "watch_dropped"):
+            at = _number(record.get("audio_t"))
+            self.events.append((f"{at:8.1f} " if at is not None else " " * 9) + _event_line(record))
+            self.events = self.events[-6:]
+
+    def _update_channel(self, record: dict[str, Any]) -> None:
+        channels = self.status.get("channels")
+        if not isinstance(channels, list):
+            return
+        for channel in channels:
+            if isinstance(channel, dict) and _first(channel, "name", "channel") == record.get("channel"):
+                channel["code"] = record.get("code")
+
+    def render(self) -> str:
+        text = format_status(self.status, self.unicode) if self.status else "waiting for handd..."
+        if self.events:
+            text += "\nrecent\n" + "\n".join(f"  {line}" for line in self.events)
+        if self.dropped:
+            text += f"\n({self.dropped} records dropped: this terminal did not keep up)"
+        return text + "\n\nCtrl-C to leave"
+
+
+def _unicode_ok(stream: TextIO) -> bool:
+    return (getattr(stream, "encoding", "") or "").lower().replace("-", "") in ("utf8", "utf_8")
+
+
+# ----------------------------------------------------------------------------------------------- commands
+
+
+def _cmd_status(connection: Connection, args: argparse.Namespace, out: TextIO) -> int:
+    status = connection.ask({"op": "status"}).get("status")
+    if not isinstance(status, dict):
+        raise CtlError(EXIT_PROTOCOL, "handd's status reply has no status object")
+    if args.json:
+        print(json.dumps(status, separators=(",", ":")), file=out)
+    else:
+        print(format_status(status, _unicode_ok(out)), file=out)
+    return EXIT_OK
+
+
+def _cmd_watch(connection: Connection, args: argparse.Namespace, out: TextIO) -> int:
+    connection.ask({"op": "watch"})
+    live = out.isatty() and not args.json
+    records = _records(connection)
+    if not live:
+        for record in records:
+            if record is not None:
+                print(json.dumps(record, separators=(",", ":")), file=out, flush=True)
+        return EXIT_OK
+    view = LiveView(_unicode_ok(out))
+    connection.sock.settimeout(REDRAW_EVERY_S)
+    out.write("\x1b[?25l")  # hide the cursor while redrawing
+    try:
+        drawn_at, dirty = 0.0, True
+        for record in records:
+            if record is not None:
+                view.update(record)
+                dirty = True
+            now = time.monotonic()
+            if dirty and now - drawn_at >= REDRAW_EVERY_S:
+                # home, then each line cleared to its end, then the rest of the screen cleared
+                frame = view.render().replace("\n", "\x1b[K\n")
+                out.write(f"\x1b[H{frame}\x1b[K\x1b[J")
+                out.flush()
+                drawn_at, dirty = now, False
+    finally:
+        out.write("\x1b[?25h\n")
+        out.flush()
+    return EXIT_OK
+
+
+def _records(connection: Connection) -> Iterator[dict[str, Any] | None]:
+    """Records until the daemon goes away (CtlError); None when a read timed out (time to redraw)."""
+    while True:
+        yield connection.receive()
+
+
+def _cmd_override(connection: Connection, args: argparse.Namespace, out: TextIO) -> int:
+    pose = parse_pose_arg(args.pose)
+    return _report(connection.ask({"op": "override", "pose": pose}), "override", out)
+
+
+def _simple(op: str) -> Any:
+    def command(connection: Connection, args: argparse.Namespace, out: TextIO) -> int:
+        return _report(connection.ask({"op": op}), op, out)
+
+    return command
+
+
+def _report(reply: dict[str, Any], op: str, out: TextIO) -> int:
+    state = reply.get("state")
+    pose = reply.get("pose")
+    text = f"{op}: ok"
+    if state is not None:
+        text += f", state {state}"
+    if isinstance(pose, list):
+        text += ", pose " + " ".join(
+            f"{FINGERS[i] if i < len(FINGERS) else i}={_compact(p, 6)}" for i, p in enumerate(pose)
+        )
+    if op == "stop":
+        text += " (latched: `handctl arm` resumes)"
+    print(text, file=out)
+    return EXIT_OK
+
+
+def _cmd_thermal(connection: Connection, args: argparse.Namespace, out: TextIO) -> int:
+    reply = connection.ask({"op": "thermal"})
+    channels = reply.get("channels")
+    if args.json or not isinstance(channels, list):
+        print(json.dumps({k: v for k, v in reply.items() if k != "ok"}, separators=(",", ":")), file=out)
+    else:
+        print(format_status({"channels": channels}, _unicode_ok(out)).split("\n", 1)[-1], file=out)
+    return EXIT_OK
+
+
+def _cmd_history(connection: Connection, args: argparse.Namespace, out: TextIO) -> int:
+    reply = connection.ask({"op": "history", "n": args.n})
+    history = reply.get("history")
+    if args.json or not isinstance(history, list):
+        print(json.dumps(history, separators=(",", ":")), file=out)
+        return EXIT_OK
+    if not history:
+        print("(nothing heard yet)", file=out)
+    for entry in history:
+        at = _number(entry.get("audio_t")) if isinstance(entry, dict) else None
+        print((f"{at:9.1f} s  " if at is not None else "") + _word(entry), file=out)
+    return EXIT_OK
+
+
+def _cmd_ping(connection: Connection, args: argparse.Namespace, out: TextIO) -> int:
+    connection.ask({"op": "ping"})
+    print("pong", file=out)
+    return EXIT_OK
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="handctl", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--socket", default=None, help=f"control socket (default $HANDD_SOCKET, else {DEFAULT_SOCKET})"
+    )
+    parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a reply (default 5)")
+    sub = parser.add_subparsers(metavar="COMMAND")
+
+    status = sub.add_parser("status", help="state, pose, channels, last words, counters")
+    status.add_argument("--json", action="store_true", help="the daemon's status object as one JSON line")
+    status.set_defaults(func=_cmd_status)
+    watch = sub.add_parser("watch", help="live view (JSON lines when not on a terminal)")
+    watch.add_argument("--json", action="store_true", help="JSON lines even on a terminal")
+    watch.set_defaults(func=_cmd_watch)
+    override = sub.add_parser("override", help="hold a pose: a word (three) or five numbers (1,0,0,1,1)")
+    override.add_argument("pose", metavar="POSE")
+    override.set_defaults(func=_cmd_override)
+    for name, op, text in (
+        ("release", "release", "end the override"),
+        ("arm", "arm", "number words move the hand; ends an emergency stop"),
+        ("disarm", "disarm", "number words are ignored"),
+        ("stop", "stop", "emergency stop: relax and latch until arm"),
+        ("clear-fault", "clear_fault", "after a hardware fault: back to disarmed"),
+    ):
+        sub.add_parser(name, help=text).set_defaults(func=_simple(op))
+    thermal = sub.add_parser("thermal", help="per-channel temperature estimates")
+    thermal.add_argument("--json", action="store_true")
+    thermal.set_defaults(func=_cmd_thermal)
+    history = sub.add_parser("history", help="the last words heard")
+    history.add_argument("-n", type=int, default=10, help="how many (1..100, default 10)")
+    history.add_argument("--json", action="store_true")
+    history.set_defaults(func=_cmd_history)
+    sub.add_parser("ping", help="is handd there?").set_defaults(func=_cmd_ping)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None, out: TextIO | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    stream = out or sys.stdout
+    if not hasattr(args, "func"):
+        parser.print_help(sys.stderr)
+        return EXIT_USAGE
+    path = args.socket or os.environ.get("HANDD_SOCKET") or DEFAULT_SOCKET
+    try:
+        if args.func is _cmd_override:
+            parse_pose_arg(args.pose)  # a usage error needs no daemon
+        connection = Connection(path, args.timeout)
+        try:
+            return int(args.func(connection, args, stream))
+        finally:
+            connection.close()
+    except CtlError as error:
+        print(f"handctl: {error}", file=sys.stderr)
+        return error.exit_code
+    except KeyboardInterrupt:
+        return EXIT_OK if args.func is _cmd_watch else 130
+    except BrokenPipeError:  # `handctl watch | head`
+        with contextlib.suppress(OSError):
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - so the interpreter's final flush is quiet
+        return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,173 @@
+"""`make install` / `make uninstall` against a temporary root (DESTDIR), offline.
+
+The wheel is built with this venv's setuptools (no build isolation, no index) and installed without
+dependencies, so the test needs no network; everything else is the real script.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+INSTALL_SH = REPO / "scripts" / "install.sh"
+
+# A venv without pip, installed into by this interpreter's pip: skips ensurepip (seconds per install).
+FAST = {"HANDD_INSTALL_PIP": sys.executable}
+
+pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="make is not installed")
+
+
+def _config_source(tmp_path: Path) -> Path:
+    """The repository's etc/handd.yaml; a stand-in while it does not exist yet."""
+    real = REPO / "etc" / "handd.yaml"
+    if real.is_file():
+        return real
+    stand_in = tmp_path / "handd.yaml"
+    stand_in.write_text("# stand-in for etc/handd.yaml\ncontrol:\n  socket_path: /run/handd/control.sock\n")
+    return stand_in
+
+
+def _run(
+    target: str, destdir: Path, config: Path, *extra: str, env_extra: dict[str, str] | None = None
+) -> subprocess.CompletedProcess[str]:
+    env = {
+        **(env_extra or {}),
+        **os.environ,
+        "DESTDIR": str(destdir),
+        "PYTHON": sys.executable,
+        "HANDD_CONFIG": str(config),
+        "HANDD_BUILD_PYTHON": sys.executable,
+        "HANDD_BUILD_ARGS": "--no-build-isolation --no-index",
+        "HANDD_INSTALL_PIP_ARGS": "--no-deps --no-index",
+    }
+    command = (
+        ["make", "-s", "-C", str(REPO), target] if not extra else ["bash", str(INSTALL_SH), target, *extra]
+    )
+    return subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.slow
+def test_install_reinstall_and_uninstall_into_destdir(tmp_path: Path) -> None:
+    root = tmp_path / "root"
+    config = _config_source(tmp_path)
+    venv = root / "opt" / "handd"
+
+    first = _run("install", root, config)
+    assert first.returncode == 0, first.stdout + first.stderr
+    out = first.stdout
+    assert "not creating the handd user" in out
+    for step in (
+        "systemctl daemon-reload",
+        "systemctl enable --now handd",
+        "handctl status",
+        "journalctl -u handd",
+    ):
+        assert step in out
+
+    # the venv, its scripts rewritten to run from /opt/handd, and a package that imports from it
+    for script in ("handd", "handctl"):
+        assert (venv / "bin" / script).read_text().startswith("#!/opt/handd/bin/python")
+    for path in (venv / "bin").iterdir():
+        if path.is_file() and not path.is_symlink():
+            assert str(root) not in path.read_text(errors="replace"), path
+    probe = subprocess.run(
+        [str(venv / "bin" / "python"), "-c", "import handd.ctl; print(handd.ctl.__file__)"],
+        capture_output=True, text=True, cwd=tmp_path, check=True,
+    )  # fmt: skip
+    assert probe.stdout.startswith(str(venv))
+    help_text = subprocess.run(
+        [str(venv / "bin" / "python"), "-m", "handd.ctl", "--help"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    ).stdout
+    assert "exit codes" in help_text
+    assert os.readlink(root / "usr" / "local" / "bin" / "handctl") == "/opt/handd/bin/handctl"
+
+    # config, unit, models, docs
+    installed_config = root / "etc" / "handd" / "handd.yaml"
+    assert installed_config.read_bytes() == config.read_bytes()
+    assert (root / "etc" / "handd" / "handd.yaml.dist").read_bytes() == config.read_bytes()
+    unit = root / "etc" / "systemd" / "system" / "handd.service"
+    assert unit.read_bytes() == (REPO / "systemd" / "handd.service").read_bytes()
+    for model in (REPO / "models").glob("*.tflite"):
+        assert (venv / "share" / "handd" / "models" / model.name).read_bytes() == model.read_bytes()
+        sidecar = model.with_suffix(".json")
+        if sidecar.exists():
+            assert (venv / "share" / "handd" / "models" / sidecar.name).exists()
+    if (REPO / "docs" / "INSTALL.md").exists():
+        assert (venv / "share" / "doc" / "handd" / "INSTALL.md").exists()
+
+    # an edited config survives a reinstall; the new default goes beside it
+    installed_config.write_text(installed_config.read_text() + "\n# edited by the technician\n")
+    edited = installed_config.read_text()
+    second = _run("install", root, config, env_extra=FAST)
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert "kept your edited" in second.stdout and "handd.yaml.new" in second.stdout
+    assert installed_config.read_text() == edited
+    assert (root / "etc" / "handd" / "handd.yaml.new").read_bytes() == config.read_bytes()
+
+    # uninstall: the venv, the unit and the link go; the edited config stays
+    gone = _run("uninstall", root, config)
+    assert gone.returncode == 0, gone.stdout + gone.stderr
+    assert not venv.exists() and not unit.exists()
+    assert not (root / "usr" / "local" / "bin" / "handctl").exists()
+    assert installed_config.read_text() == edited
+    assert not (root / "etc" / "handd" / "handd.yaml.new").exists()
+    assert "kept your edited" in gone.stdout
+
+    purged = _run("uninstall", root, config, "--purge")
+    assert purged.returncode == 0, purged.stdout + purged.stderr
+    assert not (root / "etc" / "handd").exists()
+
+
+@pytest.mark.slow
+def test_unedited_config_is_replaced_and_removed(tmp_path: Path) -> None:
+    """The pristine copy tells an unedited config apart: it is updated in place and removed on uninstall."""
+    root = tmp_path / "root"
+    config = tmp_path / "handd.yaml"
+    config.write_text("control: {}\n")
+    # A wheel built once from a copy of the sources (an in-tree build would write build/ into the checkout).
+    sources = tmp_path / "src"
+    sources.mkdir()
+    shutil.copy(REPO / "pyproject.toml", sources)
+    shutil.copytree(REPO / "handd", sources / "handd", ignore=shutil.ignore_patterns("__pycache__"))
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation", "--no-index",
+         "-w", str(tmp_path / "dist"), str(sources)],
+        check=True, capture_output=True, cwd=tmp_path,
+    )  # fmt: skip
+    wheel = {"HANDD_WHEEL": str(next((tmp_path / "dist").glob("handd-*.whl"))), **FAST}
+    assert _run("install", root, config, env_extra=wheel).returncode == 0
+    venv_python = root / "opt" / "handd" / "bin" / "python"
+    code = "import handd.ctl; print(handd.ctl.__file__)"
+    probe = subprocess.run([str(venv_python), "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    assert probe.stdout.startswith(str(root / "opt" / "handd")), probe.stderr
+    config.write_text("control: {max_clients: 4}\n")
+    again = _run("install", root, config, env_extra=wheel)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert (root / "etc" / "handd" / "handd.yaml").read_text() == "control: {max_clients: 4}\n"
+    assert not (root / "etc" / "handd" / "handd.yaml.new").exists()
+    assert _run("uninstall", root, config).returncode == 0
+    assert not (root / "etc" / "handd").exists()
+    assert not (root / "opt" / "handd").exists()
+
+
+def test_usage_and_refusal_without_root_or_destdir(tmp_path: Path) -> None:
+    usage = subprocess.run(["bash", str(INSTALL_SH)], capture_output=True, text=True)
+    assert usage.returncode == 2 and "usage" in usage.stderr
+    if os.getuid() == 0:
+        pytest.skip("the not-root refusal needs a non-root user")
+    refused = subprocess.run(
+        ["bash", str(INSTALL_SH), "install"],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "DESTDIR": ""},
+    )
+    assert refused.returncode == 1 and "run as root" in refused.stderr
