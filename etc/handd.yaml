@@ -42,7 +42,7 @@ trigger:
   # quiet 10 ms frames that end an utterance (each adds 10 ms of latency)
   hangover_frames: 12
   # shorter sounds are ignored, s
-  min_speech_s: 0.1
+  min_speech_s: 0.06
   # a sound this long is classified at once; the rest of it is ignored, s
   max_speech_s: 1.5
 

@@ -162,7 +162,7 @@ class Pipeline:
         started = time.perf_counter()
         prediction = await asyncio.to_thread(model.classify, window.samples)
         compute_s = time.perf_counter() - started
-        now = self.clock.now()
+        now = window.decided_t  # the audio time the window was complete, not the end of its chunk
         outcome = decider.step(prediction.scores, now)
         hand.counters["utterances"] += 1
         record: dict[str, Any] = {

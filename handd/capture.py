@@ -1,0 +1,639 @@
+"""Capture: audio into the pipeline as int16 mono 16 kHz chunks.
+
+Two sources behind one `AudioSource` protocol:
+
+- `PyAudioSource`: a microphone through PyAudio (PortAudio, ALSA on Linux). PortAudio's callback thread
+  mixes each block down to mono, resamples it to 16 kHz (`StreamResampler`, stateful, so chunk edges are
+  seamless), cuts it into ``chunk_samples`` chunks and hands them to the event loop with
+  ``loop.call_soon_threadsafe`` into a bounded queue. When the queue is full the **oldest** chunk is
+  dropped and counted in ``dropped`` (the newest audio is what the user is saying now). A device that
+  cannot be opened, or stops delivering audio for ``stall_timeout_s``, is closed and opened again with
+  exponential backoff; every attempt is reported through ``emit`` (``capture_retry``), never raised.
+- `WavSource`: a recording (any rate, resampled), optionally looped and paced in real time; the final
+  partial chunk of a pass is yielded too.
+
+pyaudio is imported only when a `PyAudioSource` opens, so the rest of handd runs without it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import threading
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
+from math import gcd
+from pathlib import Path
+from typing import Any, Protocol, TypeVar, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+
+from handd import wavfile
+from handd.errors import CaptureError, ConfigError
+from handd.features import SAMPLE_RATE
+from handd.settings import setting
+
+Int16Array = npt.NDArray[np.int16]
+Float64Array = npt.NDArray[np.float64]
+Emit = Callable[[dict[str, Any]], None]
+T = TypeVar("T")
+
+
+def _no_emit(record: dict[str, Any]) -> None:
+    del record
+
+
+@runtime_checkable
+class AudioSource(Protocol):
+    """Where the pipeline's audio comes from: int16 mono 16 kHz chunks, in order."""
+
+    @property
+    def dropped(self) -> int:
+        """Chunks lost because the consumer fell behind (overruns)."""
+        ...
+
+    def frames(self) -> AsyncIterator[Int16Array]:
+        """The chunks, until the source ends or is closed."""
+        ...
+
+    def close(self) -> None:
+        """Stop: `frames` ends soon after. Safe to call more than once, from the event loop."""
+        ...
+
+
+@dataclass(frozen=True)
+class CaptureSettings:
+    """The microphone and how its audio reaches the pipeline."""
+
+    device: str | int = setting(
+        "default",
+        "input device: 'default', a device index, or a case-insensitive part of its name "
+        "(an exact name wins over a partial one)",
+    )
+    device_rate_hz: int = setting(
+        0, "rate to open the device at, Hz (0 = the device's default); resampled to 16 kHz", min=0, max=384000
+    )
+    channels: int = setting(
+        0, "channels to open (0 = mono if the device offers it, else stereo)", min=0, max=2
+    )
+    chunk_samples: int = setting(
+        1600, "samples per chunk handed to the pipeline, at 16 kHz", min=16, max=16000
+    )
+    queue_chunks: int = setting(
+        50, "chunks the queue holds before the oldest is dropped (50 x 1600 = 5 s)", min=2, max=10000
+    )
+    retry_initial_s: float = setting(0.5, "first wait before reopening a failed device, seconds", min=0.001)
+    retry_max_s: float = setting(10.0, "longest wait between reopening attempts, seconds", min=0.001)
+    stall_timeout_s: float = setting(
+        2.0, "wall-clock seconds without audio after which the device is reopened", min=0.05
+    )
+    close_timeout_s: float = setting(
+        2.0, "how long closing a stuck stream may take before it is abandoned, seconds", min=0.01
+    )
+
+    def check(self, key_path: str) -> None:
+        prefix = f"{key_path}." if key_path else ""
+        if self.retry_max_s < self.retry_initial_s:
+            raise ConfigError(
+                f"{prefix}retry_max_s",
+                f"{self.retry_max_s} is below retry_initial_s {self.retry_initial_s}",
+                self.retry_max_s,
+            )
+        if isinstance(self.device, int) and self.device < 0:
+            raise ConfigError(f"{prefix}device", f"device index {self.device} is negative", self.device)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Streaming resampler
+
+
+class StreamResampler:
+    """Polyphase rational resampling, block by block, equal to `scipy.signal.resample_poly` on the whole.
+
+    Same filter as resample_poly (Kaiser-windowed FIR, beta 5, ``10 * max(up, down)`` taps each side) and the
+    same alignment: output ``m`` is ``sum_k h[k] * xu[m * down + half_len - k]`` over the zero-stuffed input
+    ``xu``. Input before the stream start counts as zeros; an output is produced once all the input it
+    needs has arrived, so the stream lags by ``half_len / up`` input samples (0.6 ms for 48 kHz).
+    Because the state is the input history itself, any chunking gives the same output.
+    """
+
+    def __init__(self, rate_in: int, rate_out: int = SAMPLE_RATE) -> None:
+        if rate_in <= 0 or rate_out <= 0:
+            raise ValueError(f"rates must be positive, got {rate_in} -> {rate_out}")
+        common = gcd(rate_in, rate_out)
+        self.up = rate_out // common
+        self.down = rate_in // common
+        self.passthrough = self.up == self.down
+        if self.passthrough:
+            self._bank: Float64Array = np.ones((1, 1))
+            self._half_len = 0
+        else:
+            from scipy.signal import firwin
+
+            max_rate = max(self.up, self.down)
+            self._half_len = 10 * max_rate
+            h = firwin(2 * self._half_len + 1, 1.0 / max_rate, window=("kaiser", 5.0)) * self.up
+            taps_per_phase = -(-h.shape[0] // self.up)
+            padded = np.zeros(taps_per_phase * self.up)
+            padded[: h.shape[0]] = h
+            # bank[phase, l] = h[phase + l * up]: the taps that meet input samples for that output phase.
+            self._bank = padded.reshape(taps_per_phase, self.up).T.copy()
+        self._taps = self._bank.shape[1]
+        self._history: Float64Array = np.zeros(self._taps - 1)
+        self._history_start = -(self._taps - 1)  # absolute input index of _history[0]
+        self._inputs = 0  # input samples received
+        self._outputs = 0  # output samples produced
+
+    def process(self, block: npt.NDArray[Any]) -> Float64Array:
+        """Resample the next ``block`` of input; returns every output sample now computable."""
+        x = np.asarray(block, dtype=np.float64)
+        if self.passthrough:
+            self._inputs += x.shape[0]
+            self._outputs += x.shape[0]
+            return x.copy()
+        self._inputs += x.shape[0]
+        buffer = np.concatenate((self._history, x))
+        # Output m needs input up to index (m * down + half_len) // up.
+        last_output = (self._inputs * self.up - 1 - self._half_len) // self.down
+        m = np.arange(self._outputs, last_output + 1)
+        if m.shape[0] == 0:
+            self._trim(buffer)
+            return np.zeros(0)
+        t = m * self.down + self._half_len
+        newest = t // self.up - self._history_start  # position in buffer of x[t // up]
+        phase = t % self.up
+        offsets = newest[:, None] - np.arange(self._taps)[None, :]
+        y = np.einsum("ml,ml->m", self._bank[phase], buffer[offsets])
+        self._outputs = int(last_output) + 1
+        self._trim(buffer)
+        return np.asarray(y, dtype=np.float64)
+
+    def _trim(self, buffer: Float64Array) -> None:
+        # Keep the input the next output still needs: from x[t_next // up - taps + 1].
+        t_next = self._outputs * self.down + self._half_len
+        keep_from = min(t_next // self.up - self._taps + 1, self._inputs)
+        cut = keep_from - self._history_start
+        if cut > 0:
+            self._history = buffer[cut:].copy()
+            self._history_start = keep_from
+        else:
+            self._history = buffer
+
+
+class Rechunker:
+    """Cuts a stream of variable-size blocks into fixed-size chunks, keeping the leftover for next time."""
+
+    def __init__(self, chunk_samples: int) -> None:
+        self.chunk_samples = chunk_samples
+        self._pending: list[Float64Array] = []
+        self._pending_len = 0
+
+    def push(self, block: Float64Array) -> list[Int16Array]:
+        if block.shape[0]:
+            self._pending.append(block)
+            self._pending_len += block.shape[0]
+        n = self.chunk_samples
+        if self._pending_len < n:
+            return []
+        joined = np.concatenate(self._pending)
+        full = (joined.shape[0] // n) * n
+        rest = joined[full:]
+        self._pending = [rest] if rest.shape[0] else []
+        self._pending_len = rest.shape[0]
+        return [_to_int16(joined[i : i + n]) for i in range(0, full, n)]
+
+
+def _to_int16(samples: Float64Array) -> Int16Array:
+    return np.clip(np.round(samples), -32768, 32767).astype(np.int16)
+
+
+def mix_to_mono(interleaved: Int16Array, channels: int) -> Float64Array:
+    """Interleaved int16 frames -> mono float64 (int16 units), the mean of the channels."""
+    if channels == 1:
+        return interleaved.astype(np.float64)
+    usable = (interleaved.shape[0] // channels) * channels
+    return np.asarray(interleaved[:usable].reshape(-1, channels).mean(axis=1), dtype=np.float64)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# WAV files
+
+
+class WavSource:
+    """A recording as an `AudioSource`: read whole at construction (errors name the file)."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        loop: bool = False,
+        realtime: bool = False,
+        chunk_samples: int = 1600,
+    ) -> None:
+        if chunk_samples <= 0:
+            raise ValueError(f"chunk_samples must be positive, got {chunk_samples}")
+        self.path = Path(path)
+        self.samples: Int16Array = _to_int16(wavfile.read(path))
+        self.loop = loop
+        self.realtime = realtime
+        self.chunk_samples = chunk_samples
+        self._closed = False
+
+    @property
+    def dropped(self) -> int:
+        return 0
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.samples.shape[0] / SAMPLE_RATE)
+
+    def close(self) -> None:
+        self._closed = True
+
+    async def frames(self) -> AsyncIterator[Int16Array]:
+        loop = asyncio.get_running_loop()
+        started = loop.time()
+        yielded = 0
+        n = self.chunk_samples
+        while not self._closed:
+            for start in range(0, self.samples.shape[0], n):
+                if self._closed:
+                    return
+                chunk = self.samples[start : start + n]
+                if self.realtime:
+                    # Pace on the stream clock (no drift): a chunk is due when its last sample was "heard".
+                    delay = started + (yielded + chunk.shape[0]) / SAMPLE_RATE - loop.time()
+                    await asyncio.sleep(max(0.0, delay))
+                else:
+                    await asyncio.sleep(0)  # let the rest of the pipeline run between chunks
+                yielded += chunk.shape[0]
+                yield chunk.copy()
+            if not self.loop:
+                return
+
+
+# ----------------------------------------------------------------------------------------------------------
+# PyAudio
+
+
+class _StreamGone(Exception):
+    """The open stream stopped delivering audio (internal: triggers a reopen)."""
+
+
+class _Opened:
+    """One open PyAudio instance and stream, with the per-stream conversion state."""
+
+    def __init__(self, audio: Any, stream: Any, device_name: str, rate: int, channels: int) -> None:
+        self.audio = audio
+        self.stream = stream
+        self.device_name = device_name
+        self.rate = rate
+        self.channels = channels
+
+
+class PyAudioSource:
+    """A microphone through PyAudio; see the module docstring for threading, drops and retries.
+
+    ``backend`` is the pyaudio module or an object with the same interface (tests pass a fake one);
+    by default pyaudio is imported when the device is first opened.
+    """
+
+    def __init__(
+        self, settings: CaptureSettings | None = None, emit: Emit | None = None, backend: Any = None
+    ):
+        self.settings = settings or CaptureSettings()
+        self.emit = emit or _no_emit
+        self._backend = backend
+        self._dropped = 0
+        self.device_overflows = 0
+        """Blocks PortAudio itself flagged as overflowed (the device buffer overran before the callback)."""
+        self.retries = 0
+        self._closed = False
+        self._queue: asyncio.Queue[tuple[int, Int16Array]] | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._generation = 0
+        self._yielded_samples = 0
+        self._in_overrun = False
+        self._wake = asyncio.Event()
+
+    @property
+    def dropped(self) -> int:
+        return self._dropped
+
+    def close(self) -> None:
+        self._closed = True
+        self._wake.set()
+
+    async def frames(self) -> AsyncIterator[Int16Array]:
+        s = self.settings
+        self._loop = asyncio.get_running_loop()
+        self._queue = asyncio.Queue(maxsize=s.queue_chunks)
+        delay = s.retry_initial_s
+        attempt = 0
+        while not self._closed:
+            try:
+                # If we are cancelled while PortAudio is still opening, the stream is closed once it opens.
+                opened = await _in_daemon_thread(
+                    self._open, None, "handd-capture-open", on_abandoned=_close_in_background
+                )
+            except CaptureError as error:
+                attempt += 1
+                self.retries += 1
+                self.emit(
+                    {
+                        "event": "capture_retry",
+                        "device": str(s.device),
+                        "attempt": attempt,
+                        "retry_in_s": delay,
+                        "reason": str(error),
+                        "audio_t": self._audio_t(),
+                    }
+                )
+                await self._sleep_unless_closed(delay)
+                delay = min(delay * 2.0, s.retry_max_s)
+                continue
+            attempt = 0
+            delay = s.retry_initial_s
+            self.emit(
+                {
+                    "event": "capture_open",
+                    "device": opened.device_name,
+                    "rate_hz": opened.rate,
+                    "channels": opened.channels,
+                    "audio_t": self._audio_t(),
+                }
+            )
+            try:
+                async for chunk in self._chunks_of(opened):
+                    yield chunk
+            except _StreamGone as gone:
+                self.emit(
+                    {
+                        "event": "capture_lost",
+                        "device": opened.device_name,
+                        "reason": str(gone),
+                        "audio_t": self._audio_t(),
+                    }
+                )
+            finally:
+                await self._close_opened(opened)
+
+    async def _chunks_of(self, opened: _Opened) -> AsyncIterator[Int16Array]:
+        assert self._queue is not None
+        generation = self._generation
+        while not self._closed:
+            get = asyncio.ensure_future(self._queue.get())
+            wake = asyncio.ensure_future(self._wake.wait())
+            try:
+                done, _ = await asyncio.wait(
+                    {get, wake}, timeout=self.settings.stall_timeout_s, return_when=asyncio.FIRST_COMPLETED
+                )
+            finally:
+                wake.cancel()
+                if not get.done():
+                    get.cancel()
+            if get not in done:
+                if self._closed:
+                    return
+                raise _StreamGone(f"no audio for {self.settings.stall_timeout_s} s")
+            chunk_generation, chunk = get.result()
+            if chunk_generation != generation:
+                continue  # a late block from a stream already closed
+            if self._in_overrun and self._queue.qsize() < self._queue.maxsize // 2:
+                self._in_overrun = False  # caught up: the next drop starts a new overrun record
+            self._yielded_samples += chunk.shape[0]
+            yield chunk
+
+    async def _sleep_unless_closed(self, seconds: float) -> None:
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self._wake.wait(), timeout=seconds)
+
+    def _audio_t(self) -> float:
+        return self._yielded_samples / SAMPLE_RATE
+
+    # -- the callback thread side ------------------------------------------------------------------------
+
+    def _enqueue(self, generation: int, chunk: Int16Array) -> None:
+        """On the event loop: put a chunk, dropping the oldest when the queue is full."""
+        queue = self._queue
+        if queue is None or generation != self._generation:
+            return
+        if queue.full():
+            queue.get_nowait()
+            self._dropped += 1
+            if not self._in_overrun:
+                self._in_overrun = True
+                self.emit(
+                    {
+                        "event": "overrun",
+                        "stage": "capture",
+                        "dropped": self._dropped,
+                        "policy": "drop_oldest",
+                        "audio_t": self._audio_t(),
+                    }
+                )
+        queue.put_nowait((generation, chunk))
+
+    def _make_callback(self, generation: int, channels: int, rate: int) -> Callable[..., Any]:
+        loop = self._loop
+        assert loop is not None
+        resampler = StreamResampler(rate, SAMPLE_RATE)
+        rechunker = Rechunker(self.settings.chunk_samples)
+        backend = self._backend
+        continue_flag = backend.paContinue
+        abort_flag = backend.paAbort
+        overflow_flag = getattr(backend, "paInputOverflow", 0x2)
+
+        def callback(
+            in_data: bytes | None, frame_count: int, time_info: Any, status: int
+        ) -> tuple[None, int]:
+            del frame_count, time_info
+            if self._closed or generation != self._generation:
+                return (None, abort_flag)
+            if status & overflow_flag:
+                self.device_overflows += 1
+            if not in_data:
+                return (None, continue_flag)
+            mono = mix_to_mono(np.frombuffer(in_data, dtype="<i2"), channels)
+            for chunk in rechunker.push(resampler.process(mono)):
+                try:
+                    loop.call_soon_threadsafe(self._enqueue, generation, chunk)
+                except RuntimeError:  # the loop is closed: we are shutting down
+                    return (None, abort_flag)
+            return (None, continue_flag)
+
+        return callback
+
+    # -- opening and closing (in worker threads: PortAudio calls block) -----------------------------------
+
+    def _open(self) -> _Opened:
+        s = self.settings
+        if self._backend is None:
+            try:
+                import pyaudio
+            except ImportError as error:
+                raise CaptureError(str(s.device), f"pyaudio is not installed ({error})") from error
+            self._backend = pyaudio
+        backend = self._backend
+        try:
+            audio = backend.PyAudio()
+        except Exception as error:  # PortAudio initialisation failed: report it and retry later
+            raise CaptureError(str(s.device), f"PortAudio failed to start: {error}") from error
+        try:
+            index, info = find_device(audio, s.device)
+            rate = s.device_rate_hz or round(float(info.get("defaultSampleRate", SAMPLE_RATE)))
+            channels = self._choose_channels(audio, index, info, rate)
+            self._generation += 1
+            generation = self._generation
+            frames_per_buffer = max(1, round(s.chunk_samples * rate / SAMPLE_RATE))
+            stream = audio.open(
+                format=backend.paInt16,
+                channels=channels,
+                rate=rate,
+                input=True,
+                input_device_index=index,
+                frames_per_buffer=frames_per_buffer,
+                stream_callback=self._make_callback(generation, channels, rate),
+            )
+        except CaptureError:
+            audio.terminate()
+            raise
+        except Exception as error:  # PortAudio reports a vanished or busy device as OSError/IOError
+            audio.terminate()
+            raise CaptureError(str(s.device), f"cannot open the input stream: {error}") from error
+        return _Opened(audio, stream, str(info.get("name", index)), rate, channels)
+
+    def _choose_channels(self, audio: Any, index: int, info: dict[str, Any], rate: int) -> int:
+        wanted = self.settings.channels
+        if wanted:
+            return wanted
+        max_channels = int(info.get("maxInputChannels", 1))
+        for channels in (1, 2):
+            if channels > max_channels:
+                break
+            try:
+                if audio.is_format_supported(
+                    rate, input_device=index, input_channels=channels, input_format=self._backend.paInt16
+                ):
+                    return channels
+            except ValueError:  # pyaudio raises ValueError for an unsupported format
+                continue
+        return min(2, max(1, max_channels))
+
+    async def _close_opened(self, opened: _Opened) -> None:
+        self._generation += 1  # late callbacks of this stream abort themselves and are not queued
+        try:
+            await _in_daemon_thread(
+                lambda: _close_blocking(opened), self.settings.close_timeout_s, "handd-capture-close"
+            )
+        except TimeoutError:
+            self.emit(
+                {
+                    "event": "capture_close_abandoned",
+                    "device": opened.device_name,
+                    "timeout_s": self.settings.close_timeout_s,
+                    "audio_t": self._audio_t(),
+                }
+            )
+        except Exception as error:  # a stream that fails to close is already gone; the reopen goes on
+            self.emit(
+                {
+                    "event": "capture_close_failed",
+                    "device": opened.device_name,
+                    "reason": str(error),
+                    "audio_t": self._audio_t(),
+                }
+            )
+
+
+def find_device(audio: Any, device: str | int) -> tuple[int, dict[str, Any]]:
+    """(index, info) of the input device ``device`` names; `CaptureError` listing the inputs if none fits."""
+    infos = [audio.get_device_info_by_index(i) for i in range(audio.get_device_count())]
+    inputs = [(i, info) for i, info in enumerate(infos) if int(info.get("maxInputChannels", 0)) > 0]
+    available = ", ".join(f"{i}: {info.get('name')!r}" for i, info in inputs) or "none"
+    if isinstance(device, int):
+        for i, info in inputs:
+            if i == device:
+                return i, info
+        raise CaptureError(str(device), f"no input device with that index (inputs: {available})")
+    if device == "default":
+        try:
+            info = audio.get_default_input_device_info()
+        except OSError as error:
+            raise CaptureError(device, f"no default input device (inputs: {available})") from error
+        return int(info["index"]), info
+    wanted = device.casefold()
+    for i, info in inputs:
+        if str(info.get("name", "")).casefold() == wanted:
+            return i, info
+    for i, info in inputs:
+        if wanted in str(info.get("name", "")).casefold():
+            return i, info
+    raise CaptureError(device, f"no input device has that name (inputs: {available})")
+
+
+def _close_blocking(opened: _Opened) -> None:
+    try:
+        opened.stream.stop_stream()
+        opened.stream.close()
+    finally:
+        opened.audio.terminate()
+
+
+def _close_in_background(opened: _Opened) -> None:
+    threading.Thread(target=_close_blocking, args=(opened,), name="handd-capture-close", daemon=True).start()
+
+
+async def _in_daemon_thread(
+    fn: Callable[[], T],
+    timeout_s: float | None,
+    name: str,
+    on_abandoned: Callable[[T], None] | None = None,
+) -> T:
+    """Run blocking ``fn`` in a daemon thread (one stuck in PortAudio must not hold up interpreter exit).
+
+    When the caller stops waiting (cancelled, or ``timeout_s`` passed) before ``fn`` returns,
+    ``on_abandoned`` gets the late result in that thread, so that a device opened for nobody is closed.
+    """
+    loop = asyncio.get_running_loop()
+    future: asyncio.Future[T] = loop.create_future()
+    lock = threading.Lock()
+    state = {"abandoned": False, "delivered": False}
+
+    def settle(result: T | None, error: BaseException | None) -> None:
+        if future.done():  # given up after the result was on its way: nobody will use it
+            if error is None and on_abandoned is not None:
+                on_abandoned(result)  # type: ignore[arg-type]
+            return
+        if error is not None:
+            future.set_exception(error)
+        else:
+            future.set_result(result)  # type: ignore[arg-type]
+
+    def run() -> None:
+        try:
+            result: T | None = fn()
+            error: BaseException | None = None
+        except BaseException as caught:  # handed to the awaiting coroutine, which decides
+            result, error = None, caught
+        with lock:
+            abandoned = state["abandoned"]
+            state["delivered"] = not abandoned
+        if not abandoned:
+            try:
+                loop.call_soon_threadsafe(settle, result, error)
+                return
+            except RuntimeError:  # the loop closed while we were blocked
+                pass
+        if error is None and on_abandoned is not None:
+            on_abandoned(result)  # type: ignore[arg-type]
+
+    threading.Thread(target=run, name=name, daemon=True).start()
+    try:
+        if timeout_s is None:
+            return await future
+        return await asyncio.wait_for(asyncio.shield(future), timeout=timeout_s)
+    except (asyncio.CancelledError, TimeoutError):
+        with lock:
+            state["abandoned"] = not state["delivered"]
+        raise

@@ -1,0 +1,134 @@
+"""Decision: classifier scores for one window -> an accepted word, or a rejection with its reason.
+
+Pure and synchronous, on audio time (``now`` in stream seconds). Rules, in the order they are checked:
+
+1. ``unknown`` is never accepted (``reason="unknown"``).
+2. The top score must reach the word's threshold (``word_thresholds`` or the global ``threshold``).
+3. The top score must lead the runner-up by ``margin`` (0 turns this off).
+4. Within ``refractory_s`` after an accepted word, other words are rejected (``reason="refractory"``),
+   so one utterance that produces two windows moves the hand once. ``safety_words`` (``off`` by
+   default) pass through the refractory time: relaxing the hand must never wait.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Literal
+
+from handd.errors import ConfigError
+from handd.settings import setting
+
+RejectReason = Literal["no_scores", "invalid_scores", "unknown", "below_threshold", "margin", "refractory"]
+
+
+@dataclass(frozen=True)
+class DecisionSettings:
+    """When a classified window becomes a command."""
+
+    threshold: float = setting(0.7, "minimum top-1 probability to accept a word (0-1)", min=0.0, max=1.0)
+    word_thresholds: Mapping[str, float] = setting(
+        doc="per-word thresholds that replace `threshold` for those words, e.g. {off: 0.5} (0-1)",
+        default_factory=lambda: MappingProxyType({}),
+        min=0.0,
+        max=1.0,
+    )
+    margin: float = setting(
+        0.0, "minimum lead of the top-1 probability over the top-2 (0 = off)", min=0.0, max=1.0
+    )
+    refractory_s: float = setting(
+        1.0, "seconds of audio after an accepted word during which other words are rejected", min=0.0
+    )
+    unknown_label: str = setting("unknown", "the label that is never accepted")
+    safety_words: tuple[str, ...] = setting(
+        ("off",), "words accepted even within the refractory time (relaxing must never wait)"
+    )
+
+    def check(self, key_path: str) -> None:
+        prefix = f"{key_path}." if key_path else ""
+        if self.unknown_label in self.word_thresholds:
+            raise ConfigError(
+                f"{prefix}word_thresholds.{self.unknown_label}",
+                f"{self.unknown_label!r} is never accepted, so it cannot have a threshold",
+            )
+        if self.unknown_label in self.safety_words:
+            raise ConfigError(
+                f"{prefix}safety_words", f"{self.unknown_label!r} is never accepted, so it cannot be one"
+            )
+
+    def threshold_for(self, word: str) -> float:
+        return self.word_thresholds.get(word, self.threshold)
+
+
+@dataclass(frozen=True)
+class Accepted:
+    """A word the recognizer accepts: the `command` record's fields."""
+
+    word: str
+    confidence: float
+    audio_t: float
+
+
+@dataclass(frozen=True)
+class Rejected:
+    """A window that did not become a command, and why (``reason`` is a stable code)."""
+
+    word: str
+    confidence: float
+    audio_t: float
+    reason: RejectReason
+
+
+class Decider:
+    """Thresholds, unknown rejection and the refractory time; one call per classified window."""
+
+    def __init__(self, settings: DecisionSettings | None = None) -> None:
+        self.settings = settings or DecisionSettings()
+        self._last_accepted_t: float | None = None
+        self.last: Accepted | Rejected | None = None
+        """The outcome of the latest call, with the rejection reason."""
+
+    @property
+    def last_reason(self) -> str | None:
+        """Why the latest window was rejected (None when it was accepted or nothing was decided yet)."""
+        return self.last.reason if isinstance(self.last, Rejected) else None
+
+    def step(self, scores: Mapping[str, float], now: float) -> Accepted | None:
+        """The accepted word for ``scores`` at audio time ``now``, or None (see `last_reason`)."""
+        outcome = self.decide(scores, now)
+        return outcome if isinstance(outcome, Accepted) else None
+
+    def decide(self, scores: Mapping[str, float], now: float) -> Accepted | Rejected:
+        """Like `step`, but a rejection comes back as a `Rejected` carrying its reason."""
+        outcome = self._decide(scores, now)
+        if isinstance(outcome, Accepted):
+            self._last_accepted_t = now
+        self.last = outcome
+        return outcome
+
+    def reset(self) -> None:
+        """Forget the refractory time (e.g. after the stream restarts)."""
+        self._last_accepted_t = None
+        self.last = None
+
+    def _decide(self, scores: Mapping[str, float], now: float) -> Accepted | Rejected:
+        s = self.settings
+        if not scores:
+            return Rejected("", 0.0, now, "no_scores")
+        values = [float(v) for v in scores.values()]
+        if not all(math.isfinite(v) for v in values):
+            return Rejected("", 0.0, now, "invalid_scores")
+        ranked = sorted(scores.items(), key=lambda item: float(item[1]), reverse=True)
+        word, confidence = ranked[0][0], float(ranked[0][1])
+        if word == s.unknown_label:
+            return Rejected(word, confidence, now, "unknown")
+        if confidence < s.threshold_for(word):
+            return Rejected(word, confidence, now, "below_threshold")
+        if s.margin > 0.0 and len(ranked) > 1 and confidence - float(ranked[1][1]) < s.margin:
+            return Rejected(word, confidence, now, "margin")
+        in_refractory = self._last_accepted_t is not None and now - self._last_accepted_t < s.refractory_s
+        if in_refractory and word not in s.safety_words:
+            return Rejected(word, confidence, now, "refractory")
+        return Accepted(word, confidence, now)

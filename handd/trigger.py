@@ -1,0 +1,361 @@
+"""Trigger: a voice-activity detector that picks the 1 s window around each utterance for the classifier.
+
+Pure and on audio time: `Trigger.process(chunk)` takes int16-unit samples in any chunking and returns the
+windows completed by them. Internally the stream is cut into fixed frames of ``frame_ms`` (leftovers kept),
+and every decision is made per frame, so the same audio in any chunking gives the same windows.
+
+Per frame:
+
+1. Level: the frame's RMS in dBFS after a band-pass (``band_low_hz``-``band_high_hz``, 2nd-order
+   Butterworth, state carried across frames), which ignores hum, rumble and hiss outside speech.
+2. Noise floor: falls quickly towards quieter frames (``floor_fall``, a fraction of the gap per frame)
+   and rises slowly (``floor_rise_db_per_s``), so it follows the low envelope of the noise, tracks a
+   level that drifts slower than the rise rate, and barely moves during a word.
+3. Speech starts after ``onset_frames`` consecutive frames above floor + ``margin_db`` (and above
+   ``min_level_dbfs``); it continues while frames stay above floor + ``release_margin_db`` and ends after
+   ``hangover_frames`` frames below that. Segments shorter than ``min_speech_s`` are clicks, not words.
+4. The window is emitted as soon as the utterance ends (hangover elapsed) or reaches ``max_speech_s``
+   (then the rest of that sound is ignored until it ends). It is placed on the utterance: ``centre``
+   centres it on the energy centroid but keeps ``pre_roll_s`` before the onset and the speech end inside
+   it when the utterance fits; ``onset`` starts it ``pre_roll_s`` before the onset. The window may wait
+   at most ``max_wait_s`` for audio after the utterance is declared over (0: it ends where the audio
+   seen so far ends, so the classifier can run at once; the window is shifted earlier to fit).
+   Audio before the stream start is zeros.
+
+Frames quieter than ``min_level_dbfs`` are never speech. Frames below -85 dBFS (digital silence, a muted
+input) also leave the floor alone: they say nothing about the room's noise. The floor is learnt from the
+20th percentile of the first ``warmup_s`` of non-silent frames, during which nothing triggers.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from handd.errors import ConfigError
+from handd.features import SAMPLE_RATE, WINDOW_SAMPLES
+from handd.ring_buffer import RingBuffer
+from handd.settings import setting
+
+Float64Array = npt.NDArray[np.float64]
+Emit = Callable[[dict[str, Any]], None]
+
+_INT16_FULL_SCALE_SQ = 32768.0**2
+_TINY = 1e-12  # keeps log10 finite for digital silence (-120 dBFS)
+_SILENCE_DBFS = -85.0  # below ~2 LSB RMS: digital silence or a muted input, not room noise
+
+
+@dataclass(frozen=True)
+class TriggerSettings:
+    """How speech is found in the stream and which second of it is classified."""
+
+    frame_ms: float = setting(10.0, "VAD frame length, ms (whole samples at 16 kHz)", min=5.0, max=50.0)
+    band_low_hz: float = setting(200.0, "lower edge of the band whose level is measured, Hz", min=20.0)
+    band_high_hz: float = setting(4000.0, "upper edge of that band, Hz", max=7900.0)
+    margin_db: float = setting(9.0, "speech starts this far above the noise floor, dB", min=1.0, max=60.0)
+    release_margin_db: float = setting(
+        4.0, "speech goes on while frames stay this far above the floor, dB", min=0.0, max=60.0
+    )
+    min_level_dbfs: float = setting(-60.0, "frames quieter than this are never speech, dBFS", max=0.0)
+    floor_rise_db_per_s: float = setting(
+        2.0, "how fast the noise floor may rise towards louder frames, dB/s", min=0.01, max=100.0
+    )
+    floor_fall: float = setting(
+        0.3, "fraction of the gap the floor falls per frame towards a quieter frame", min=0.001, max=1.0
+    )
+    warmup_s: float = setting(
+        0.3, "audio (not digital silence) at the start used only to learn the floor, s", min=0.0
+    )
+    overlong_floor_rise_db_per_s: float = setting(
+        20.0,
+        "floor rise while a sound outlasts max_speech_s: a lasting sound becomes background, dB/s",
+        min=0.01,
+        max=1000.0,
+    )
+    onset_frames: int = setting(3, "consecutive loud frames that start speech", min=1, max=100)
+    hangover_frames: int = setting(
+        12, "quiet frames that end speech (adds frame_ms each to the latency)", min=1, max=200
+    )
+    min_speech_s: float = setting(0.06, "shorter sounds are ignored, s", min=0.0, max=5.0)
+    max_speech_s: float = setting(
+        1.5, "a sound this long gets its window at once; the rest of it is ignored, s", min=0.2, max=10.0
+    )
+    placement: Literal["centre", "onset"] = setting("centre", "where the 1 s window sits on the utterance")
+    pre_roll_s: float = setting(0.1, "audio kept before the speech onset, s", min=0.0, max=0.9)
+    max_wait_s: float = setting(
+        0.0,
+        "longest the window may wait for audio after the utterance is declared over (adds latency), s",
+        min=0.0,
+        max=1.0,
+    )
+
+    def check(self, key_path: str) -> None:
+        prefix = f"{key_path}." if key_path else ""
+        if self.band_low_hz >= self.band_high_hz:
+            raise ConfigError(
+                f"{prefix}band_low_hz", f"{self.band_low_hz} must be below band_high_hz {self.band_high_hz}"
+            )
+        if self.release_margin_db > self.margin_db:
+            raise ConfigError(
+                f"{prefix}release_margin_db",
+                f"{self.release_margin_db} is above margin_db {self.margin_db} (speech would end at once)",
+            )
+        if self.min_speech_s >= self.max_speech_s:
+            raise ConfigError(
+                f"{prefix}min_speech_s", f"{self.min_speech_s} must be below max_speech_s {self.max_speech_s}"
+            )
+
+    @property
+    def frame_samples(self) -> int:
+        return round(self.frame_ms * SAMPLE_RATE / 1000.0)
+
+
+@dataclass(frozen=True, eq=False)  # holds an array: compare fields, not windows
+class Window:
+    """One second of audio to classify and where it sits in the stream (audio time, seconds)."""
+
+    samples: Float64Array
+    """(16000,) float64 in int16 units, like `handd.wavfile.read`."""
+    start_t: float
+    end_t: float
+    speech_start_t: float
+    speech_end_t: float
+    decided_t: float
+    """Audio time at which the window was complete and emitted (latency = decided_t - speech_end_t)."""
+    reason: Literal["end", "max_speech"]
+    peak_db: float
+    """Loudest frame of the utterance above the noise floor, dB (a rough SNR)."""
+
+
+@dataclass(frozen=True)
+class _Utterance:
+    speech_start_t: float
+    speech_end_t: float
+    reason: Literal["end", "max_speech"]
+    peak_db: float
+
+
+class Trigger:
+    """Speech segmentation and window placement; see the module docstring."""
+
+    _IDLE, _SPEECH, _OVERLONG = 0, 1, 2
+
+    def __init__(self, settings: TriggerSettings | None = None, emit: Emit | None = None) -> None:
+        from scipy.signal import butter
+
+        self.settings = s = settings or TriggerSettings()
+        self.emit = emit
+        self._frame = s.frame_samples
+        self._frame_s = self._frame / SAMPLE_RATE
+        self._sos = butter(2, [s.band_low_hz, s.band_high_hz], btype="bandpass", fs=SAMPLE_RATE, output="sos")
+        self._zi: Float64Array = np.zeros((self._sos.shape[0], 2))
+        self._pending: Float64Array = np.zeros(self._frame)
+        self._pending_len = 0
+        history_s = (
+            s.max_speech_s
+            + s.pre_roll_s
+            + s.max_wait_s
+            + 1.0
+            + (s.hangover_frames + s.onset_frames + 2) * self._frame_s
+        )
+        self._max_wait_samples = round(s.max_wait_s * SAMPLE_RATE)
+        self._waiting: list[tuple[int, _Utterance]] = []  # (window start sample, utterance), due in order
+        self._ring = RingBuffer(math.ceil(history_s * SAMPLE_RATE) + WINDOW_SAMPLES, np.float64)
+        self._frames_seen = 0
+        self._warmup_frames = max(1, math.ceil(s.warmup_s / self._frame_s))
+        self._rise_per_frame = s.floor_rise_db_per_s * self._frame_s
+        self._overlong_rise_per_frame = s.overlong_floor_rise_db_per_s * self._frame_s
+        self._warmup_levels: list[float] = []
+        self.floor_db: float | None = None
+        """The current noise floor, dBFS (None until the warm-up is over)."""
+        self._state = self._IDLE
+        self._loud_run: list[tuple[float, float, float]] = []  # (frame start s, weight, level above floor)
+        self._quiet = 0
+        self._speech_start = 0.0
+        self._speech_end = 0.0
+        self._weight_sum = 0.0
+        self._weighted_t = 0.0
+        self._peak_db = 0.0
+
+    @property
+    def samples_seen(self) -> int:
+        """Samples taken in whole frames so far (audio time x 16000)."""
+        return self._frames_seen * self._frame
+
+    def process(self, chunk: npt.NDArray[Any]) -> list[Window]:
+        """Feed the next samples (1-D, int16 units); returns the windows they complete, oldest first."""
+        x = np.asarray(chunk, dtype=np.float64)
+        if x.ndim != 1:
+            raise ValueError(f"trigger input must be 1-D, got shape {x.shape}")
+        windows: list[Window] = []
+        n = x.shape[0]
+        frame = self._frame
+        pos = 0
+        if self._pending_len:
+            take = min(frame - self._pending_len, n)
+            self._pending[self._pending_len : self._pending_len + take] = x[:take]
+            self._pending_len += take
+            pos = take
+            if self._pending_len < frame:
+                return windows
+            self._step(self._pending.copy(), windows)
+            self._pending_len = 0
+        while pos + frame <= n:
+            self._step(x[pos : pos + frame], windows)
+            pos += frame
+        rest = n - pos
+        if rest:
+            self._pending[:rest] = x[pos:]
+            self._pending_len = rest
+        return windows
+
+    # -- per frame ---------------------------------------------------------------------------------------
+
+    def _step(self, frame: Float64Array, windows: list[Window]) -> None:
+        from scipy.signal import sosfilt
+
+        s = self.settings
+        self._ring.write(frame)
+        filtered, self._zi = sosfilt(self._sos, frame, zi=self._zi)
+        level = 10.0 * math.log10(float(np.mean(filtered * filtered)) / _INT16_FULL_SCALE_SQ + _TINY)
+        frame_start = self._frames_seen * self._frame_s
+        self._frames_seen += 1
+        frame_end = self._frames_seen * self._frame_s
+        self._release_waiting(windows)
+
+        audible = level > s.min_level_dbfs
+        informative = level > _SILENCE_DBFS
+        if self.floor_db is None:
+            if informative:
+                # Learn the floor from a low percentile: robust to a click or a word during the warm-up.
+                self._warmup_levels.append(level)
+                if len(self._warmup_levels) >= self._warmup_frames:
+                    self.floor_db = float(np.percentile(self._warmup_levels, 20))
+            return
+        floor = self.floor_db
+        if informative:
+            self._update_floor(level, floor)
+        above = level - floor
+        loud = audible and above > s.margin_db
+        on = audible and above > s.release_margin_db
+        weight = 10.0 ** (level / 10.0) - 10.0 ** (floor / 10.0)
+
+        if self._state == self._IDLE:
+            if not loud:
+                self._loud_run.clear()
+                return
+            self._loud_run.append((frame_start, weight, above))
+            if len(self._loud_run) < s.onset_frames:
+                return
+            self._state = self._SPEECH
+            self._speech_start = self._loud_run[0][0]
+            self._weight_sum = self._weighted_t = self._peak_db = 0.0
+            for start, w, a in self._loud_run:
+                self._accumulate(start, w, a)
+            self._loud_run.clear()
+            self._speech_end = frame_end
+            self._quiet = 0
+        elif self._state == self._SPEECH:
+            if on:
+                self._accumulate(frame_start, weight, above)
+                self._speech_end = frame_end
+                self._quiet = 0
+            else:
+                self._quiet += 1
+                if self._quiet >= s.hangover_frames:
+                    self._state = self._IDLE
+                    self._finish("end", frame_end, windows)
+                    return
+            if frame_end - self._speech_start >= s.max_speech_s - 1e-9:
+                self._state = self._OVERLONG
+                self._quiet = 0
+                self._speech_end = frame_end
+                self._finish("max_speech", frame_end, windows)
+        else:  # overlong: wait for the sound to end before listening again
+            self._quiet = 0 if on else self._quiet + 1
+            if self._quiet >= s.hangover_frames:
+                self._state = self._IDLE
+
+    def _update_floor(self, level: float, floor: float) -> None:
+        if level < floor:
+            self.floor_db = floor + self.settings.floor_fall * (level - floor)
+        else:
+            rise = self._overlong_rise_per_frame if self._state == self._OVERLONG else self._rise_per_frame
+            self.floor_db = floor + min(rise, level - floor)
+
+    def _accumulate(self, frame_start: float, weight: float, above: float) -> None:
+        if weight > 0.0:
+            self._weight_sum += weight
+            self._weighted_t += weight * (frame_start + 0.5 * self._frame_s)
+        self._peak_db = max(self._peak_db, above)
+
+    def _finish(self, reason: Literal["end", "max_speech"], now: float, windows: list[Window]) -> None:
+        s = self.settings
+        duration = self._speech_end - self._speech_start
+        accepted = duration >= s.min_speech_s - 1e-9
+        if self.emit is not None:
+            self.emit(
+                {
+                    "event": "speech",
+                    "audio_t": now,
+                    "speech_start_t": round(self._speech_start, 4),
+                    "speech_end_t": round(self._speech_end, 4),
+                    "reason": reason if accepted else "too_short",
+                    "peak_db": round(self._peak_db, 1),
+                }
+            )
+        if not accepted:
+            return
+        utterance = _Utterance(self._speech_start, self._speech_end, reason, self._peak_db)
+        self._waiting.append((self._place(), utterance))
+        self._release_waiting(windows)
+
+    def _release_waiting(self, windows: list[Window]) -> None:
+        """Emit the placed windows whose last sample has now been seen."""
+        while self._waiting and self._waiting[0][0] + WINDOW_SAMPLES <= self.samples_seen:
+            start_sample, u = self._waiting.pop(0)
+            windows.append(
+                Window(
+                    samples=self._read_window(start_sample),
+                    start_t=start_sample / SAMPLE_RATE,
+                    end_t=(start_sample + WINDOW_SAMPLES) / SAMPLE_RATE,
+                    speech_start_t=u.speech_start_t,
+                    speech_end_t=u.speech_end_t,
+                    decided_t=self.samples_seen / SAMPLE_RATE,
+                    reason=u.reason,
+                    peak_db=u.peak_db,
+                )
+            )
+
+    def _place(self) -> int:
+        """First sample of the window for the utterance just declared over (at `samples_seen`)."""
+        s = self.settings
+        onset_bound = self._speech_start - s.pre_roll_s  # latest start that keeps the pre-roll
+        end_bound = self._speech_end - 1.0  # earliest start that keeps the speech end
+        if s.placement == "onset":
+            start = onset_bound
+        else:
+            if self._weight_sum > 0.0:
+                centre = self._weighted_t / self._weight_sum
+            else:
+                centre = 0.5 * (self._speech_start + self._speech_end)
+            start = centre - 0.5
+            if end_bound <= onset_bound:  # the utterance fits: keep both ends in
+                start = min(max(start, end_bound), onset_bound)
+            else:  # longer than the window: stay within the utterance
+                start = min(max(start, onset_bound), end_bound)
+        start_sample = round(start * SAMPLE_RATE)
+        latest = self.samples_seen + self._max_wait_samples - WINDOW_SAMPLES
+        return min(start_sample, latest)
+
+    def _read_window(self, start_sample: int) -> Float64Array:
+        end_sample = start_sample + WINDOW_SAMPLES
+        held_from = max(start_sample, self._ring.oldest_index, 0)
+        samples = np.zeros(WINDOW_SAMPLES)
+        samples[held_from - start_sample :] = self._ring.read_range(held_from, end_sample)
+        return samples
