@@ -73,7 +73,9 @@ def _interpreter_class() -> Any:
 
         return Interpreter
     except ImportError as error:
-        raise ModelError("runtime", "no TFLite runtime: install ai-edge-litert (or tflite-runtime)") from error
+        raise ModelError(
+            "runtime", "no TFLite runtime: install ai-edge-litert (or tflite-runtime)"
+        ) from error
 
 
 def make_interpreter(model_path: Path, threads: int = 1, xnnpack: bool = True) -> Any:
@@ -108,7 +110,9 @@ class Classifier:
     timings: Timings = field(default_factory=Timings)
 
     @classmethod
-    def load(cls, model_path: str | Path = DEFAULT_MODEL, threads: int = 1, xnnpack: bool = True) -> Classifier:
+    def load(
+        cls, model_path: str | Path = DEFAULT_MODEL, threads: int = 1, xnnpack: bool = True
+    ) -> Classifier:
         path = Path(model_path)
         name = str(path)
         if not path.is_file():
@@ -123,10 +127,9 @@ class Classifier:
         if not isinstance(sidecar, dict) or sidecar.get("format") != SIDECAR_FORMAT:
             raise ModelError(str(side), f"sidecar format is not {SIDECAR_FORMAT!r}")
         digest = sha256_of(path)
-        if sidecar.get("tflite_sha256") != digest:
-            raise ModelError(
-                name, f"sha256 {digest[:12]}... does not match the sidecar's {str(sidecar.get('tflite_sha256'))[:12]}..."
-            )
+        expected = str(sidecar.get("tflite_sha256"))
+        if expected != digest:
+            raise ModelError(name, f"sha256 {digest[:12]}... does not match the sidecar's {expected[:12]}...")
         labels = tuple(sidecar.get("labels", ()))
         if labels != LABELS:
             raise ModelError(str(side), f"labels {list(labels)} are not handd's {list(LABELS)}")
@@ -153,9 +156,13 @@ class Classifier:
             if dtype == "int8" and (
                 not np.isclose(scale, quant.scale, rtol=1e-6) or int(zero_point) != quant.zero_point
             ):
-                raise ModelError(side, f"{what} quantization ({scale}, {zero_point}) disagrees with the sidecar")
+                raise ModelError(
+                    side, f"{what} quantization ({scale}, {zero_point}) disagrees with the sidecar"
+                )
         if int(np.prod(out["shape"])) != len(self.labels):
-            raise ModelError(str(self.model_path), f"output has {out['shape']} values, not {len(self.labels)}")
+            raise ModelError(
+                str(self.model_path), f"output has {out['shape']} values, not {len(self.labels)}"
+            )
 
     @property
     def input_shape(self) -> tuple[int, ...]:
@@ -175,12 +182,14 @@ class Classifier:
         t1 = time.perf_counter()
         self.interpreter.set_tensor(inp["index"], x)
         self.interpreter.invoke()
-        raw = self.interpreter.get_tensor(out["index"]).reshape(-1)
+        raw: npt.NDArray[Any] = np.asarray(self.interpreter.get_tensor(out["index"])).reshape(-1)
         t2 = time.perf_counter()
         if self.output_quant.dtype == "int8":
-            probs = (raw.astype(np.float32) - self.output_quant.zero_point) * self.output_quant.scale
+            probs: npt.NDArray[np.float32] = (
+                raw.astype(np.float32) - self.output_quant.zero_point
+            ) * np.float32(self.output_quant.scale)
         else:
-            probs = raw.astype(np.float32)
+            probs = np.asarray(raw, dtype=np.float32)
         self.timings = Timings(t1 - t0, t2 - t1, time.perf_counter() - t2)
         return probs
 

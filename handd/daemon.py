@@ -89,8 +89,9 @@ class Pipeline:
         try:
             await actuator.start()  # every channel relaxed before anything else
             try:
-                model = await asyncio.to_thread(Classifier.load, config.model.path, config.model.threads,
-                                                config.model.xnnpack)
+                model = await asyncio.to_thread(
+                    Classifier.load, config.model.path, config.model.threads, config.model.xnnpack
+                )
             except ModelError as error:
                 emit({"event": "model_error", **error.context()})
                 return EXIT_CONFIG
@@ -110,7 +111,9 @@ class Pipeline:
                     dataclasses.replace(config.control, socket_path=str(self.socket_path)),
                     hand,
                     emit,
-                    on_internal_error=lambda error: hand.fault(f"internal error: {error!r}") if hand else None,
+                    on_internal_error=lambda error: (
+                        hand.fault(f"internal error: {error!r}") if hand else None
+                    ),
                 )
                 await server.start()
             emit({"event": "ready", "model": str(config.model.path), "state": hand.gestures.state})
@@ -122,13 +125,9 @@ class Pipeline:
                 group.create_task(_stop_on(stop, hand), name="shutdown")
         except* _Shutdown:
             pass
-        except* HanddError as errors:
-            for error in errors.exceptions:
-                emit({"event": "crash", **error.context()})  # type: ignore[attr-defined]
-            exit_code = EXIT_ERROR
-        except* Exception as errors:
-            for error in errors.exceptions:
-                emit({"event": "crash", "error": type(error).__name__, "message": str(error)})
+        except* Exception as group_error:
+            for failure in group_error.exceptions:
+                emit({"event": "crash", **_describe(failure)})
             exit_code = EXIT_ERROR
         finally:
             self.notifier.stopping()
@@ -194,6 +193,12 @@ class Pipeline:
             self.notifier.watchdog()
 
 
+def _describe(failure: BaseException) -> dict[str, Any]:
+    if isinstance(failure, HanddError):
+        return failure.context()
+    return {"error": type(failure).__name__, "message": str(failure)}
+
+
 def _request_stop(stop: asyncio.Event, emit: logs.Emitter, signum: int) -> None:
     emit({"event": "signal", "signal": signal.Signals(signum).name})
     stop.set()
@@ -215,7 +220,9 @@ def open_source(config: Config, emit: logs.Emitter) -> AudioSource:
     audio = config.audio
     if audio.source == "wav":
         return WavSource(
-            Path(audio.wav_path), loop=audio.loop, realtime=audio.realtime,
+            Path(audio.wav_path),
+            loop=audio.loop,
+            realtime=audio.realtime,
             chunk_samples=audio.capture.chunk_samples,
         )
     return PyAudioSource(audio.capture, emit=emit)
@@ -265,7 +272,9 @@ def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> 
         return EXIT_CONFIG
     config = dataclasses.replace(
         config,
-        audio=dataclasses.replace(config.audio, source="wav", wav_path=str(wav), loop=False, realtime=realtime),
+        audio=dataclasses.replace(
+            config.audio, source="wav", wav_path=str(wav), loop=False, realtime=realtime
+        ),
         hardware=dataclasses.replace(config.hardware, driver="simulated"),
     )
     clock = AudioClock()
@@ -275,7 +284,9 @@ def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> 
         print(f"handd replay: {error}", file=sys.stderr)
         return EXIT_CONFIG
     bus = open_bus(config, clock.now, emit)
-    pipeline = Pipeline(config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock)
+    pipeline = Pipeline(
+        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock
+    )
     return asyncio.run(pipeline.run())
 
 

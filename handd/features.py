@@ -99,7 +99,7 @@ def resample(audio: npt.NDArray[Any], rate: int, target: int = SAMPLE_RATE) -> n
 
 
 def compute(audio: npt.NDArray[Any], params: FeatureParams = PAPER, rate: int = SAMPLE_RATE) -> FloatArray:
-    """The feature of one window: int16 audio (or float in int16 units) at any ``rate``, resampled, fit to 1 s.
+    """The feature of one window: int16 audio (or float in int16 units) at any ``rate``, resampled, 1 s.
 
     A window that is not exactly ``window_samples`` long after resampling is zero-padded or cut at the end:
     callers that care which second is used choose it first (see `handd.wavfile.one_second`).
@@ -120,7 +120,7 @@ def _spectrogram(x: npt.NDArray[np.float64], params: FeatureParams) -> FloatArra
     from scipy.signal import spectrogram
 
     _, _, sxx = spectrogram(x, fs=params.sample_rate, nperseg=params.nperseg, noverlap=params.noverlap)
-    return np.log(sxx + params.log_offset).astype(np.float32)
+    return np.asarray(np.log(sxx + params.log_offset), dtype=np.float32)
 
 
 def _logmel(x: npt.NDArray[np.float64], params: FeatureParams) -> FloatArray:
@@ -165,5 +165,5 @@ def check_params(params: FeatureParams, expected_shape: tuple[int, ...], source:
     if tuple(d for d in expected_shape if d != 1) != (rows, cols):
         raise ModelError(
             source,
-            f"model input shape {tuple(expected_shape)} does not match the {params.kind} feature {rows}x{cols}",
+            f"model input {tuple(expected_shape)} does not match the {params.kind} feature {rows}x{cols}",
         )

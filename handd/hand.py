@@ -51,7 +51,7 @@ class Hand:
         self.counters = {"utterances": 0, "commands": 0, "rejected": 0, "gestures": 0}
         self.overruns: Callable[[], int] = lambda: 0
         self.watchers = Broadcast(watch_queue)
-        """Every record the daemon emits reaches `handctl watch` through this (the daemon adds it as a listener)."""
+        """Every record the daemon emits reaches `handctl watch` through this (a listener of the emitter)."""
 
     # voice
     def command(self, word: str, confidence: float, audio_t: float) -> GestureResult:

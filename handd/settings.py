@@ -24,8 +24,8 @@ def setting(
     default: Any = dataclasses.MISSING,
     doc: str = "",
     *,
-    min: float | None = None,  # noqa: A002 - reads as the YAML author thinks of it
-    max: float | None = None,  # noqa: A002
+    min: float | None = None,
+    max: float | None = None,
     default_factory: Any = dataclasses.MISSING,
 ) -> Any:
     """A settings field: default, doc (with the unit) and an optional inclusive range."""
@@ -100,7 +100,8 @@ def _convert(hint: Any, value: Any, path: str, metadata: Mapping[str, Any]) -> A
             return tuple(_convert(args[0], v, f"{path}[{i}]", metadata) for i, v in enumerate(value))
         if len(value) != len(args):
             raise ConfigError(path, f"must have {len(args)} items, got {len(value)}", value)
-        return tuple(_convert(a, v, f"{path}[{i}]", metadata) for i, (a, v) in enumerate(zip(args, value)))
+        pairs = enumerate(zip(args, value, strict=True))
+        return tuple(_convert(a, v, f"{path}[{i}]", metadata) for i, (a, v) in pairs)
     if origin in (dict, Mapping):
         if not isinstance(value, Mapping):
             raise ConfigError(path, f"must be a mapping, got {_show(value)}", value)

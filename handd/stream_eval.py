@@ -233,7 +233,9 @@ async def _replay(config: Config, wav: Path) -> tuple[list[Record], float]:
 
     source = WavSource(wav, loop=False, realtime=False, chunk_samples=config.audio.capture.chunk_samples)
     bus = FakeLTC2605(address=config.actuator.address, clock=clock.now, emit=emit)
-    pipeline = Pipeline(config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock)
+    pipeline = Pipeline(
+        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock
+    )
     started = time.perf_counter()
     await pipeline.run()
     return records, time.perf_counter() - started
@@ -271,10 +273,12 @@ def markdown(metrics: dict[str, Any]) -> str:
                    f"SNR {metrics['snr_db'][0]:g}-{metrics['snr_db'][1]:g} dB"),
         ("command recall", _pct(metrics["recall"])),
         ("substitutions", str(metrics["substitutions"])),
-        ("unknown words accepted", f"{metrics['unknown_accepted']} ({_pct(metrics['unknown_accepted_rate'])})"),
+        ("unknown words accepted", f"{metrics['unknown_accepted']} "
+                                   f"({_pct(metrics['unknown_accepted_rate'])})"),
         ("triggers in noise", str(metrics["triggers_in_noise"])),
         ("false movements per hour", str(metrics["false_movements_per_hour"])),
-        ("latency from speech end p50 / p95", f"{metrics['latency_p50_ms']} / {metrics['latency_p95_ms']} ms"),
+        ("latency from speech end p50 / p95",
+         f"{metrics['latency_p50_ms']} / {metrics['latency_p95_ms']} ms"),
         ("replay speed", f"{metrics['replay_speed_x']}x real time"),
     ]  # fmt: skip
     lines = ["| metric | value |", "|---|---|", *(f"| {k} | {v} |" for k, v in rows)]

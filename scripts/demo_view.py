@@ -15,11 +15,16 @@ def describe(record: dict[str, Any]) -> str | None:
     event = record.get("event")
     t = f"[{float(record.get('audio_t', 0.0)):7.2f} s]"
     if event == "command":
-        return f"{t} heard  {record['word']!r:9} confidence {record['confidence']:.2f} (state {record['state']})"
+        return (
+            f"{t} heard  {record['word']!r:9} confidence {record['confidence']:.2f} (state {record['state']})"
+        )
     if event == "utterance" and record.get("word") is None:
-        return f"{t} ignored {record['label']!r} ({record.get('rejected')}, confidence {record['confidence']:.2f})"
+        why = record.get("rejected")
+        return f"{t} ignored {record['label']!r} ({why}, confidence {record['confidence']:.2f})"
     if event == "gesture":
-        fingers = " ".join(f"{name}={'#' if p >= 0.5 else '.'}" for name, p in zip(FINGERS, record["pose"]))
+        fingers = " ".join(
+            f"{name}={'#' if p >= 0.5 else '.'}" for name, p in zip(FINGERS, record["pose"], strict=False)
+        )
         return f"{t} pose   {fingers}  <- {record['word']}"
     if event in ("ready", "stopped", "fault", "thermal_cutback", "ontime_limit", "signal"):
         extra = {k: v for k, v in record.items() if k not in ("event", "ts", "level")}
@@ -68,7 +73,10 @@ def main() -> int:
     gestures = sum(1 for r in records if r.get("event") == "gesture")
     print(f"demo: {commands} commands accepted, {gestures} poses applied")
     print("demo: last DAC codes per channel: " + ", ".join(f"{c}={v}" for c, v in sorted(codes.items())))
-    print("demo: every channel relaxed at exit: " + ("yes" if codes and all(v == 0 for v in codes.values()) else "NO"))
+    print(
+        "demo: every channel relaxed at exit: "
+        + ("yes" if codes and all(v == 0 for v in codes.values()) else "NO")
+    )
     return 0
 
 

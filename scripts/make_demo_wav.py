@@ -43,14 +43,17 @@ def main() -> int:
         "# demo/demo.wav",
         "",
         "Built by `scripts/make_demo_wav.py` from ../shared/data/speech: real Speech Commands v0.02 clips",
-        f"(speakers of the `{args.split}` split, never trained on) at 25 dB SNR over Speech Commands background",
-        "noise (pink noise, exercise bike). Speech Commands: Warden 2018, CC BY 4.0.",
+        f"(speakers of the `{args.split}` split, never trained on) at 25 dB SNR over Speech Commands",
+        "background noise (pink noise, exercise bike). Speech Commands: Warden 2018, CC BY 4.0.",
         "",
         "| t (s) | word | speaker (source:id) | file in ../shared/data/speech |",
         "|---|---|---|---|",
     ]
     for u in truth:
-        lines.append(f"| {u.speech_start_t:.2f} | {u.word} | {u.speaker} | {Path(u.path).parent.name}/{Path(u.path).name} |")
+        lines.append(
+            f"| {u.speech_start_t:.2f} | {u.word} | {u.speaker} | {Path(u.path).parent.name}/"
+            f"{Path(u.path).name} |"
+        )
     (args.out / "SOURCES.md").write_text("\n".join(lines) + "\n")
     (args.out / "truth.json").write_text(json.dumps([u.__dict__ for u in truth], indent=1) + "\n")
     print(f"wrote {args.out / 'demo.wav'}: {len(stream) / 16000:.1f} s, {len(truth)} words")

@@ -49,9 +49,9 @@ def checkable_unit(tmp_path: Path) -> Path:
     copy = tmp_path / "handd.service"
     assert "ExecStopPost=/opt/handd/bin/handd relax" in text
     copy.write_text(
-        text.replace(f"ExecStart={EXEC_START}", f"ExecStart={true} run --config /etc/handd/handd.yaml").replace(
-            "ExecStopPost=/opt/handd/bin/handd", f"ExecStopPost={true}"
-        )
+        text.replace(
+            f"ExecStart={EXEC_START}", f"ExecStart={true} run --config /etc/handd/handd.yaml"
+        ).replace("ExecStopPost=/opt/handd/bin/handd", f"ExecStopPost={true}")
     )
     return copy
 

@@ -54,7 +54,7 @@ def test_truncated_header_is_refused(tmp_path: Path) -> None:
     wavfile.write(good, np.zeros(16000))
     bad = tmp_path / "cut.wav"
     bad.write_bytes(good.read_bytes()[:30])
-    with pytest.raises(AudioError, match="cut.wav"):
+    with pytest.raises(AudioError, match=r"cut\.wav"):
         wavfile.read(bad)
 
 
