@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import struct
 import warnings
 import wave
 from pathlib import Path
@@ -38,7 +37,7 @@ def read_native(path: str | Path) -> tuple[Float64Array, int]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", wavfile.WavFileWarning)  # extra RIFF chunks (LIST, fact) are fine
             rate, data = wavfile.read(p)
-    except (ValueError, EOFError, OSError, IndexError, struct.error) as error:  # scipy on bad RIFF data
+    except Exception as error:  # scipy's parser raises many kinds on bad RIFF data (even UnboundLocalError)
         raise AudioError(name, f"not a readable WAV file ({error})") from error
     if rate <= 0:
         raise AudioError(name, f"sample rate {rate} is not positive")

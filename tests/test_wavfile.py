@@ -80,3 +80,10 @@ def test_one_second_picks_the_loudest_second() -> None:
     got = wavfile.one_second(x)
     assert got.shape == (16000,)
     assert np.abs(got).sum() == pytest.approx(1000.0 * 1000)
+
+
+def test_riff_header_with_junk_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "junk.wav"
+    path.write_bytes(b"RIFF\x00\x00\x00\x00WAVEjunk")
+    with pytest.raises(AudioError, match="not a readable WAV"):
+        wavfile.read(path)
