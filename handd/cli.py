@@ -33,7 +33,9 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(metavar="COMMAND")
 
     run = sub.add_parser("run", help="the daemon (what systemd starts)")
-    run.add_argument("--config", type=Path, default=None, help="YAML configuration (default /etc/handd/handd.yaml)")
+    run.add_argument(
+        "--config", type=Path, default=None, help="YAML configuration (default /etc/handd/handd.yaml)"
+    )
     run.add_argument("--socket", type=Path, default=None, help="control socket path (overrides the config)")
     run.set_defaults(func=_run)
 
@@ -41,7 +43,9 @@ def _parser() -> argparse.ArgumentParser:
     relax.add_argument("--config", type=Path, default=None)
     relax.set_defaults(func=_relax)
 
-    replay = sub.add_parser("replay", help="the whole pipeline over a recording, simulated hand, JSON on stdout")
+    replay = sub.add_parser(
+        "replay", help="the whole pipeline over a recording, simulated hand, JSON on stdout"
+    )
     replay.add_argument("wav", type=Path)
     replay.add_argument("--config", type=Path, default=None)
     replay.add_argument("--realtime", action="store_true", help="pace the recording in real time")
@@ -77,7 +81,9 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--synth", choices=("on", "off"), default="on", help="add synthesized speech")
     train.add_argument("--cache", type=Path, default=Path("cache"))
-    train.add_argument("--report", type=Path, default=None, help="folder for the report (default beside --out)")
+    train.add_argument(
+        "--report", type=Path, default=None, help="folder for the report (default beside --out)"
+    )
     train.add_argument("--max-minutes", type=float, default=30.0)
     train.set_defaults(func=_train)
     return parser

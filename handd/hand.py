@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -134,12 +133,8 @@ class Hand:
         if op == "history":
             return {"history": list(self.history)}
         if op == "override":
-            pose = args.get("pose")
-            if isinstance(pose, list | tuple) and (
-                len(pose) != 5 or not all(isinstance(p, int | float) and math.isfinite(p) for p in pose)
-            ):
-                raise ControlError("bad_args", "pose must be five numbers between 0 and 1")
-            result = self.gestures.override(pose, now)  # type: ignore[arg-type]
+            pose: Any = args.get("pose")  # the state machine validates it (and refuses None)
+            result = self.gestures.override(pose, now)
         elif op == "release":
             result = self.gestures.release(now)
         elif op == "arm":

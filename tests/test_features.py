@@ -31,7 +31,9 @@ def test_float_input_in_int16_units_equals_int16(speechlike: np.ndarray) -> None
     np.testing.assert_allclose(from_float, features.compute(speechlike, PAPER), atol=1e-4)
     unit_float = speechlike.astype(np.float32) / features.INT16_SCALE
     np.testing.assert_allclose(
-        features.compute(unit_float * features.INT16_SCALE, PAPER), features.compute(speechlike, PAPER), atol=1e-3
+        features.compute(unit_float * features.INT16_SCALE, PAPER),
+        features.compute(speechlike, PAPER),
+        atol=1e-3,
     )
 
 
