@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import functools
 import json
 import time
 from collections import Counter
@@ -98,17 +99,25 @@ def build_stream(
     if not by_label:
         raise ValueError("no command-word clips to build a stream from")
     labels = sorted(by_label)
-    budget_s = spec.minutes * 60 - spec.gap_s[1]
+    budget = spec.minutes * 60 * SAMPLE_RATE - spec.gap_s[1] * SAMPLE_RATE
     chosen: list[tuple[data.Clip, float]] = []
-    while budget_s > 0:
+    while budget > 0:
         if others and rng.random() < spec.other_fraction:
             group = others
         else:
             group = by_label[labels[int(rng.integers(len(labels)))]]
         clip = group[int(rng.integers(len(group)))]
         chosen.append((clip, float(rng.uniform(*spec.snr_db))))
-        budget_s -= 1.5 + float(np.mean(spec.gap_s))
+        budget -= len(_trimmed(str(clip.path))) + float(np.mean(spec.gap_s)) * SAMPLE_RATE
     return compose(chosen, noise, spec.gap_s, spec.bed_dbfs, rng)
+
+
+@functools.lru_cache(maxsize=4096)
+def _trimmed(path: str) -> npt.NDArray[np.float64]:
+    """The clip without its long silences: 100 ms kept either side of the speech."""
+    samples = wavfile.read(path)
+    start, end = speech_bounds(samples)
+    return samples[max(0, start - 1600) : end + 1600]
 
 
 def compose(
@@ -122,9 +131,7 @@ def compose(
     pieces = []
     t = int(rng.uniform(*gap_s) * SAMPLE_RATE)
     for clip, snr in chosen:
-        samples = wavfile.read(clip.path)
-        start, end = speech_bounds(samples)
-        samples = samples[max(0, start - 1600) : end + 1600]  # trim long silences, keep 100 ms
+        samples = _trimmed(str(clip.path))
         pieces.append((t, samples, clip, snr, speech_bounds(samples)))
         t += len(samples) + int(rng.uniform(*gap_s) * SAMPLE_RATE)
     total = t

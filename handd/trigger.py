@@ -146,12 +146,13 @@ class Trigger:
     _IDLE, _SPEECH, _OVERLONG = 0, 1, 2
 
     def __init__(self, settings: TriggerSettings | None = None, emit: Emit | None = None) -> None:
-        from scipy.signal import butter
+        from scipy.signal import butter, sosfilt
 
         self.settings = s = settings or TriggerSettings()
         self.emit = emit
         self._frame = s.frame_samples
         self._frame_s = self._frame / SAMPLE_RATE
+        self._sosfilt = sosfilt
         self._sos = butter(2, [s.band_low_hz, s.band_high_hz], btype="bandpass", fs=SAMPLE_RATE, output="sos")
         self._zi: Float64Array = np.zeros((self._sos.shape[0], 2))
         self._pending: Float64Array = np.zeros(self._frame)
@@ -193,36 +194,28 @@ class Trigger:
         if x.ndim != 1:
             raise ValueError(f"trigger input must be 1-D, got shape {x.shape}")
         windows: list[Window] = []
-        n = x.shape[0]
         frame = self._frame
-        pos = 0
         if self._pending_len:
-            take = min(frame - self._pending_len, n)
-            self._pending[self._pending_len : self._pending_len + take] = x[:take]
-            self._pending_len += take
-            pos = take
-            if self._pending_len < frame:
-                return windows
-            self._step(self._pending.copy(), windows)
-            self._pending_len = 0
-        while pos + frame <= n:
-            self._step(x[pos : pos + frame], windows)
-            pos += frame
-        rest = n - pos
-        if rest:
-            self._pending[:rest] = x[pos:]
-            self._pending_len = rest
+            x = np.concatenate((self._pending[: self._pending_len], x))
+        whole = x.shape[0] // frame * frame
+        if whole:
+            # One filter call per chunk, not per frame (the state carries over, so any chunking gives the
+            # same samples); the per-frame decisions then read the levels.
+            filtered, self._zi = self._sosfilt(self._sos, x[:whole], zi=self._zi)
+            power = np.mean((filtered * filtered).reshape(-1, frame), axis=1)
+            levels = 10.0 * np.log10(power / _INT16_FULL_SCALE_SQ + _TINY)
+            for i in range(whole // frame):
+                self._step(x[i * frame : (i + 1) * frame], float(levels[i]), windows)
+        rest = x.shape[0] - whole
+        self._pending[:rest] = x[whole:]
+        self._pending_len = rest
         return windows
 
     # -- per frame ---------------------------------------------------------------------------------------
 
-    def _step(self, frame: Float64Array, windows: list[Window]) -> None:
-        from scipy.signal import sosfilt
-
+    def _step(self, frame: Float64Array, level: float, windows: list[Window]) -> None:
         s = self.settings
         self._ring.write(frame)
-        filtered, self._zi = sosfilt(self._sos, frame, zi=self._zi)
-        level = 10.0 * math.log10(float(np.mean(filtered * filtered)) / _INT16_FULL_SCALE_SQ + _TINY)
         frame_start = self._frames_seen * self._frame_s
         self._frames_seen += 1
         frame_end = self._frames_seen * self._frame_s
