@@ -187,8 +187,10 @@ class Pipeline:
     _last_watchdog = 0.0
 
     def _heartbeat(self) -> None:
+        """Called by the actuator loop: WATCHDOG=1 at a quarter of systemd's timeout (wall time)."""
+        interval = self.notifier.watchdog_interval_s()
         wall = time.monotonic()
-        if wall - self._last_watchdog >= 1.0:
+        if interval is not None and wall - self._last_watchdog >= interval / 4:
             self._last_watchdog = wall
             self.notifier.watchdog()
 

@@ -12,8 +12,8 @@ from typing import Any
 import yaml
 
 REPO = Path(__file__).resolve().parent.parent
-MODEL = REPO / "models" / "kws.tflite"
-DEMO_WAV = REPO / "demo" / "demo.wav"
+MODEL = Path(os.environ.get("HANDD_TEST_MODEL", REPO / "models" / "kws.tflite"))
+DEMO_WAV = Path(os.environ.get("HANDD_TEST_DEMO_WAV", REPO / "demo" / "demo.wav"))
 HANDD = [sys.executable, "-m", "handd.cli"]
 
 

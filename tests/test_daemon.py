@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon_helpers import DEMO_WAV, HANDD, REPO, codes_at, env, last_codes, records, replay, write_config
+from daemon_helpers import DEMO_WAV, HANDD, MODEL, codes_at, env, last_codes, records, replay, write_config
 from handd import wavfile
 from handd.config import load_config
 from handd.daemon import AudioClock, Pipeline
@@ -35,8 +35,8 @@ POSES = {"three": [1, 0, 0, 0, 1], "five": [0, 0, 0, 0, 0], "two": [1, 0, 0, 1, 
 
 
 @pytest.fixture(scope="module")
-def demo_records() -> list[dict[str, object]]:
-    result = replay(DEMO_WAV)
+def demo_records(tmp_path_factory: pytest.TempPathFactory) -> list[dict[str, object]]:
+    result = replay(DEMO_WAV, write_config(tmp_path_factory.mktemp("demo")))
     assert result.returncode == 0, result.stderr
     return records(result.stdout)
 
@@ -49,7 +49,9 @@ def test_replay_hears_the_commands_and_ignores_the_rest(demo_records: list[dict[
 
 
 def test_replay_applies_poses_only_while_armed(demo_records: list[dict[str, object]]) -> None:
-    voice = [(r["word"], r["pose"]) for r in demo_records if r["event"] == "gesture" and r["word"] != "shutdown"]
+    voice = [
+        (r["word"], r["pose"]) for r in demo_records if r["event"] == "gesture" and r["word"] != "shutdown"
+    ]
     relaxed = [0.0] * 5
     assert voice == [
         ("three", POSES["three"]), ("five", POSES["five"]), ("two", POSES["two"]), ("zero", POSES["zero"]),
@@ -80,7 +82,9 @@ def test_replay_starts_by_relaxing_every_channel(demo_records: list[dict[str, ob
     assert {(r["channel"], r["code"]) for r in before} == {(c, 0) for c in "ABCDEFGH"}
 
 
-def test_decisions_do_not_depend_on_the_chunk_size(tmp_path: Path, demo_records: list[dict[str, object]]) -> None:
+def test_decisions_do_not_depend_on_the_chunk_size(
+    tmp_path: Path, demo_records: list[dict[str, object]]
+) -> None:
     config = write_config(tmp_path, audio={"capture": {"chunk_samples": 333}})
     result = replay(DEMO_WAV, config)
     assert result.returncode == 0, result.stderr
@@ -105,7 +109,9 @@ def test_decisions_do_not_depend_on_the_chunk_size(tmp_path: Path, demo_records:
 def test_config_errors_name_the_key_and_nothing_moves(tmp_path: Path, yaml_text: str, words: str) -> None:
     path = tmp_path / "bad.yaml"
     path.write_text(yaml_text)
-    result = subprocess.run([*HANDD, "run", "--config", str(path)], capture_output=True, text=True, timeout=60)
+    result = subprocess.run(
+        [*HANDD, "run", "--config", str(path)], capture_output=True, text=True, timeout=60
+    )
     assert result.returncode == 2
     assert words in result.stderr
     assert not [r for r in records(result.stdout) if r.get("event") == "dac" and r["code"] != 0]
@@ -114,10 +120,12 @@ def test_config_errors_name_the_key_and_nothing_moves(tmp_path: Path, yaml_text:
 def test_a_corrupt_model_is_refused_after_the_hand_is_relaxed(tmp_path: Path) -> None:
     model = tmp_path / "kws.tflite"
     model.write_bytes(b"TFL3 this is not a flatbuffer" * 10)
-    sidecar = json.loads((REPO / "models" / "kws.json").read_text())
+    sidecar = json.loads(MODEL.with_suffix(".json").read_text())
     (tmp_path / "kws.json").write_text(json.dumps(sidecar))
     config = write_config(tmp_path, model={"path": str(model)})
-    result = subprocess.run([*HANDD, "run", "--config", str(config)], capture_output=True, text=True, timeout=60)
+    result = subprocess.run(
+        [*HANDD, "run", "--config", str(config)], capture_output=True, text=True, timeout=60
+    )
     assert result.returncode == 2
     recs = records(result.stdout)
     errors = [r for r in recs if r["event"] == "model_error"]
@@ -135,7 +143,9 @@ def test_replay_of_a_bad_wav_names_it(tmp_path: Path, content: bytes | None) -> 
     assert str(wav) in result.stderr
 
 
-def _run_until(config: Path, predicate: object, timeout_s: float = 60, **extra_env: str) -> subprocess.Popen[str]:
+def _run_until(
+    config: Path, predicate: object, timeout_s: float = 60, **extra_env: str
+) -> subprocess.Popen[str]:
     process = subprocess.Popen(
         [*HANDD, "run", "--config", str(config), "--socket", str(config.parent / "control.sock")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env(**extra_env),
@@ -170,7 +180,7 @@ def test_systemd_notify_ready_watchdog_status_stopping(tmp_path: Path) -> None:
     listener.bind(path)
     listener.settimeout(30)
     config = write_config(tmp_path, audio={"loop": True, "realtime": True})
-    process = _run_until(config, None, NOTIFY_SOCKET=path)
+    process = _run_until(config, None, NOTIFY_SOCKET=path, WATCHDOG_USEC="2000000")
     messages: list[str] = []
     try:
         while not any("WATCHDOG=1" in m for m in messages):
@@ -225,7 +235,9 @@ def test_a_dead_i2c_bus_faults_the_hand_without_a_crash(tmp_path: Path) -> None:
     clock = AudioClock()
     bus = FakeLTC2605(clock=clock.now, emit=emit)
     source = _KillingSource(bus, clock)
-    pipeline = Pipeline(config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock)
+    pipeline = Pipeline(
+        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock
+    )
     assert asyncio.run(pipeline.run()) == 0
     events = [r["event"] for r in seen]
     assert "i2c_fault" in events and "fault" in events and "i2c_recovered" in events
