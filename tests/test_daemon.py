@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from daemon_helpers import DEMO_WAV, HANDD, MODEL, codes_at, env, last_codes, records, replay, write_config
+
 from handd import wavfile
 from handd.config import load_config
 from handd.daemon import AudioClock, Pipeline
