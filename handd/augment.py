@@ -1,0 +1,203 @@
+"""Augmentation: make one recording sound like many microphones, rooms and speakers.
+
+Waveform transforms take and return float64 samples in int16 units at 16 kHz and a `numpy` Generator, so a
+seed fixes them: background noise at a random SNR, time shift, gain, speed and pitch perturbation,
+band-limiting to 4 kHz (the 8 kHz FSDD clips), reverberation from a synthetic room. `spec_augment` masks
+frequency bands and time steps of a feature (SpecAugment). `Augmenter` chains them with the probabilities in
+`AugmentSettings`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from fractions import Fraction
+
+import numpy as np
+import numpy.typing as npt
+
+from handd.features import SAMPLE_RATE
+from handd.settings import setting
+from handd.wavfile import one_second
+
+Samples = npt.NDArray[np.float64]
+
+
+def add_noise(x: Samples, noise: Samples, snr_db: float, rng: np.random.Generator) -> Samples:
+    """``x`` plus a random stretch of ``noise`` scaled to ``snr_db`` (speech power over noise power)."""
+    if noise.size < x.size:
+        noise = np.tile(noise, int(np.ceil(x.size / max(1, noise.size))))
+    start = int(rng.integers(0, noise.size - x.size + 1))
+    piece = noise[start : start + x.size]
+    speech_power = _active_power(x)
+    noise_power = float(np.mean(piece * piece))
+    if speech_power <= 0.0 or noise_power <= 0.0:
+        return x.copy()
+    scale = np.sqrt(speech_power / (noise_power * 10 ** (snr_db / 10)))
+    return np.asarray(x + scale * piece, dtype=np.float64)
+
+
+def _active_power(x: Samples, frame: int = 160) -> float:
+    """Mean power of the loudest half of the frames: SNR of the word, not of the silence around it."""
+    n = x.size // frame
+    if n == 0:
+        return float(np.mean(x * x)) if x.size else 0.0
+    power = (x[: n * frame].reshape(n, frame) ** 2).mean(axis=1)
+    return float(np.mean(np.sort(power)[n // 2 :]))
+
+
+def time_shift(x: Samples, shift_samples: int) -> Samples:
+    """``x`` moved later (positive) or earlier (negative), zero-filled, same length."""
+    out = np.zeros_like(x)
+    if shift_samples >= 0:
+        out[shift_samples:] = x[: x.size - shift_samples] if shift_samples < x.size else 0.0
+    else:
+        out[: x.size + shift_samples] = x[-shift_samples:]
+    return out
+
+
+def gain(x: Samples, db: float) -> Samples:
+    """``x`` louder by ``db``, clipped to int16 range as a real converter would."""
+    return np.clip(x * 10 ** (db / 20), -32768.0, 32767.0)
+
+
+def speed(x: Samples, factor: float) -> Samples:
+    """Played ``factor`` times faster: shorter and higher (resampling, like a tape)."""
+    ratio = Fraction(factor).limit_denominator(50)
+    from scipy.signal import resample_poly
+
+    return np.asarray(resample_poly(x, ratio.denominator, ratio.numerator), dtype=np.float64)
+
+
+def stretch(x: Samples, factor: float, frame: int = 400, hop: int = 200, tolerance: int = 80) -> Samples:
+    """Longer by ``factor`` at the same pitch (WSOLA: each frame taken where it best continues the last)."""
+    if x.size < frame + 2 * tolerance:
+        return x.copy()
+    from scipy.signal import correlate
+
+    window = np.hanning(frame)
+    n_out = int(x.size * factor)
+    out = np.zeros(n_out + frame)
+    norm = np.zeros_like(out)
+    previous = 0
+    for position in range(0, n_out - frame + 1, hop):
+        nominal = min(int(position / factor), x.size - frame)
+        if position == 0:
+            start = nominal
+        else:
+            natural = min(previous + hop, x.size - frame)
+            low = max(0, nominal - tolerance)
+            high = min(x.size - frame, nominal + tolerance)
+            region = x[low : high + frame]
+            score = correlate(region, x[natural : natural + frame], mode="valid")
+            start = low + int(np.argmax(score))
+        out[position : position + frame] += x[start : start + frame] * window
+        norm[position : position + frame] += window
+        previous = start
+    return (out / np.maximum(norm, 1e-3))[:n_out]
+
+
+def pitch_shift(x: Samples, semitones: float) -> Samples:
+    """Higher by ``semitones`` at about the same length (stretch, then resample back)."""
+    factor = 2 ** (semitones / 12)
+    return speed(stretch(x, factor), factor)
+
+
+def band_limit(x: Samples, low_rate: int = 8000) -> Samples:
+    """Through a ``low_rate`` Hz converter and back: nothing above ``low_rate / 2`` survives."""
+    from scipy.signal import resample_poly
+
+    down = resample_poly(x, low_rate, SAMPLE_RATE)
+    return np.asarray(resample_poly(down, SAMPLE_RATE, low_rate), dtype=np.float64)[: x.size]
+
+
+def room_impulse(rt60_s: float, rng: np.random.Generator, rate: int = SAMPLE_RATE) -> Samples:
+    """A synthetic room: a direct path, then exponentially decaying noise (60 dB down after ``rt60_s``)."""
+    n = max(1, int(rt60_s * rate))
+    t = np.arange(n) / rate
+    tail = rng.standard_normal(n) * np.exp(-6.9078 * t / rt60_s)
+    delay = int(0.002 * rate)  # first reflections ~2 ms after the direct sound
+    tail[:delay] = 0.0
+    impulse = 0.3 * tail / max(1e-9, np.sqrt(np.sum(tail * tail)))
+    impulse[0] = 1.0
+    return np.asarray(impulse, dtype=np.float64)
+
+
+def reverb(x: Samples, rt60_s: float, rng: np.random.Generator) -> Samples:
+    """``x`` in a room with reverberation time ``rt60_s``, at the original level and length."""
+    from scipy.signal import fftconvolve
+
+    wet = fftconvolve(x, room_impulse(rt60_s, rng))[: x.size]
+    level = np.sqrt(_active_power(x) / max(1e-9, _active_power(wet)))
+    return np.asarray(wet * level, dtype=np.float64)
+
+
+def spec_augment(
+    feature: npt.NDArray[np.float32],
+    rng: np.random.Generator,
+    freq_masks: int = 2,
+    max_freq: int = 6,
+    time_masks: int = 2,
+    max_time: int = 10,
+) -> npt.NDArray[np.float32]:
+    """A copy of ``feature`` (frequency x time) with bands and time steps set to its mean (SpecAugment)."""
+    out = feature.copy()
+    fill = float(feature.mean())
+    rows, cols = out.shape
+    for _ in range(freq_masks):
+        width = int(rng.integers(0, max_freq + 1))
+        start = int(rng.integers(0, max(1, rows - width + 1)))
+        out[start : start + width, :] = fill
+    for _ in range(time_masks):
+        width = int(rng.integers(0, max_time + 1))
+        start = int(rng.integers(0, max(1, cols - width + 1)))
+        out[:, start : start + width] = fill
+    return out
+
+
+@dataclass(frozen=True)
+class AugmentSettings:
+    """Probabilities and ranges of the waveform augmentations (each applied independently)."""
+
+    noise_probability: float = setting(0.8, "share of clips mixed with background noise", min=0, max=1)
+    snr_min_db: float = setting(0.0, "lowest speech-to-noise ratio, dB")
+    snr_max_db: float = setting(20.0, "highest speech-to-noise ratio, dB")
+    shift_max_s: float = setting(0.1, "largest time shift either way, s", min=0)
+    gain_min_db: float = setting(-12.0, "quietest gain, dB")
+    gain_max_db: float = setting(6.0, "loudest gain, dB")
+    speed_probability: float = setting(0.4, "share of clips sped up or slowed down", min=0, max=1)
+    speed_max_change: float = setting(0.12, "largest relative speed change", min=0, max=0.5)
+    pitch_probability: float = setting(0.25, "share of clips pitch-shifted", min=0, max=1)
+    pitch_max_semitones: float = setting(3.0, "largest pitch shift either way, semitones", min=0)
+    band_limit_probability: float = setting(
+        0.2, "share of clips passed through an 8 kHz converter", min=0, max=1
+    )
+    reverb_probability: float = setting(0.3, "share of clips given room reverberation", min=0, max=1)
+    rt60_max_s: float = setting(0.6, "longest reverberation time, s", min=0.05)
+
+
+class Augmenter:
+    """A random chain of the waveform augmentations; ``noise`` is a list of background recordings."""
+
+    def __init__(self, settings: AugmentSettings, noise: list[Samples]) -> None:
+        self.settings = settings
+        self.noise = [n for n in noise if n.size > 0]
+
+    def __call__(self, x: Samples, rng: np.random.Generator) -> Samples:
+        """One augmented 1 s window from a whole clip (the word's loudest second, as `classify` takes it)."""
+        s = self.settings
+        if rng.random() < s.speed_probability:
+            x = speed(x, 1.0 + float(rng.uniform(-s.speed_max_change, s.speed_max_change)))
+        if rng.random() < s.pitch_probability:
+            x = pitch_shift(x, float(rng.uniform(-s.pitch_max_semitones, s.pitch_max_semitones)))
+        if rng.random() < s.reverb_probability:
+            x = reverb(x, float(rng.uniform(0.1, s.rt60_max_s)), rng)
+        if rng.random() < s.band_limit_probability:
+            x = band_limit(x)
+        x = one_second(x)
+        max_shift = int(s.shift_max_s * SAMPLE_RATE)
+        if max_shift:
+            x = time_shift(x, int(rng.integers(-max_shift, max_shift + 1)))
+        if self.noise and rng.random() < s.noise_probability:
+            noise = self.noise[int(rng.integers(0, len(self.noise)))]
+            x = add_noise(x, noise, float(rng.uniform(s.snr_min_db, s.snr_max_db)), rng)
+        return gain(x, float(rng.uniform(s.gain_min_db, s.gain_max_db)))

@@ -1,0 +1,564 @@
+"""Training: Keras models (`paper`, `kws`), features precomputed once, int8 export, the model sidecar.
+
+``handd train DATA --arch paper|kws --out models/X.tflite``:
+
+1. `handd.data` loads DATA and splits it by speaker; `handd.synth` adds synthetic speech to train only.
+2. Every training clip becomes ``copies`` augmented 1 s windows (`handd.augment`), every val/test clip its
+   clean 1 s window (as `handd classify` takes it); their features are computed once, in 2 processes, and
+   cached under ``--cache`` keyed by everything that decides them.
+3. Adam on class-weighted cross-entropy, SpecAugment masks drawn anew each epoch, early stopping on the
+   validation balanced accuracy (best weights kept), one progress line per epoch.
+4. Full-integer int8 export (int8 input and output) with a representative set of training features; the
+   sidecar is written, the model is loaded back through `Classifier.load` and scored float vs int8 on val
+   and test; the report (markdown, confusion matrices, training curves) goes beside the model.
+
+TensorFlow is imported here only, and only after the feature workers have forked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from handd import __version__, data, evaluate, features, synth, wavfile
+from handd.augment import Augmenter, AugmentSettings
+from handd.classifier import LABELS, SIDECAR_FORMAT, Classifier, sha256_of, sidecar_path
+from handd.data import Clip
+from handd.errors import AudioError, TrainingError
+from handd.features import FeatureParams
+from handd.settings import setting
+
+ARCHITECTURES = ("paper", "kws")
+FEATURE_OF_ARCH: dict[str, FeatureParams] = {"paper": features.PAPER, "kws": features.LOGMEL}
+PAPER_PARAMETERS = 22657
+"""The paper's Table I total (22,577 trainable + 80 BatchNorm moving statistics)."""
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """One training run."""
+
+    arch: str = setting("kws", "paper (the paper's Table I) or kws (the shipped design)")
+    epochs: int = setting(14, "most epochs (the learning rate decays over exactly this many)", min=1)
+    batch_size: int = setting(128, "clips per step", min=1)
+    learning_rate: float = setting(3e-3, "Adam's initial step size (cosine-decayed)", min=0)
+    patience: int = setting(6, "epochs without a better validation score before stopping", min=1)
+    copies: int = setting(3, "augmented windows per training clip", min=1)
+    seed: int = setting(0, "fixes the split, the augmentation, the weights and the batch order")
+    synth: bool = setting(True, "add synthesized speech to the training set")
+    max_minutes: float = setting(30.0, "stop training after this many minutes (wall clock)", min=0)
+    processes: int = setting(2, "feature workers", min=1)
+    spec_augment: bool = setting(True, "mask frequency bands and time steps each epoch")
+    representative: int = setting(500, "training features used to calibrate int8", min=1)
+    unknown_accepted_target: float = setting(
+        0.04,
+        "validation share of unknown clips accepted as a command that the unknown bias aims at",
+        min=0,
+        max=1,
+    )
+
+
+@dataclass
+class FeatureSet:
+    x: npt.NDArray[np.float32]
+    """(n, rows, cols) features."""
+    y: npt.NDArray[np.int64]
+    """(n,) label indices into `LABELS`."""
+    sources: list[str]
+
+
+@dataclass
+class RunResult:
+    sidecar: dict[str, Any]
+    model: Any
+    """The trained Keras model (float)."""
+    val: FeatureSet
+    test: FeatureSet
+
+
+def main(args: argparse.Namespace) -> int:
+    """`handd train` (arguments as cli.py defines them)."""
+    settings = TrainSettings(
+        arch=args.arch,
+        seed=args.seed,
+        synth=args.synth == "on",
+        max_minutes=args.max_minutes,
+        **({"epochs": args.epochs} if args.epochs else {}),
+    )
+    try:
+        run(args.data, args.out, settings, Path(args.cache), args.report)
+    except TrainingError as error:
+        print(f"handd train: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def run(
+    data_dir: Path,
+    out: Path,
+    settings: TrainSettings,
+    cache: Path,
+    report_dir: Path | None = None,
+    synth_settings: synth.SynthSettings | None = None,
+    augment_settings: AugmentSettings | None = None,
+) -> RunResult:
+    """Train, export, evaluate; writes ``out`` (.tflite), its sidecar and the report."""
+    if settings.arch not in ARCHITECTURES:
+        raise TrainingError(f"architecture {settings.arch!r} is not one of {', '.join(ARCHITECTURES)}")
+    started = time.monotonic()
+    params = FEATURE_OF_ARCH[settings.arch]
+    dataset = data.load_folder(data_dir, settings.seed)
+    train_clips = dataset.select("train")
+    val_clips, test_clips = dataset.select("val"), dataset.select("test")
+    if not val_clips:
+        raise TrainingError(f"{data_dir}: no validation speakers (need a source with 3 or more speakers)")
+    synthetic: list[Clip] = []
+    if settings.synth:
+        synth_cfg = synth_settings or synth.SynthSettings(seed=settings.seed)
+        print(f"synthesizing speech into {cache / 'synth'} (cached)", flush=True)
+        synthetic = synth.synthesize(cache / "synth", synth_cfg)
+    noise = [wavfile.read(path) for path in dataset.noise]
+    augment_cfg = augment_settings or AugmentSettings()
+    print(
+        f"features: {len(train_clips)} real + {len(synthetic)} synthetic training clips x {settings.copies}, "
+        f"{len(val_clips)} val, {len(test_clips)} test ({params.kind})",
+        flush=True,
+    )
+    train_set = feature_set(
+        train_clips + synthetic, params, cache, settings, augment_cfg, noise, augmented=True
+    )
+    val_set = feature_set(val_clips, params, cache, settings, augment_cfg, noise, augmented=False)
+    test_set = feature_set(test_clips, params, cache, settings, augment_cfg, noise, augmented=False)
+    print(f"features ready in {time.monotonic() - started:.0f} s", flush=True)
+
+    model, history = fit(train_set, val_set, params, settings, started)
+    unknown_bias = calibrate_unknown(model, val_set, settings.unknown_accepted_target)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    keras_path = cache / "keras" / f"{out.stem}-{settings.arch}-seed{settings.seed}.keras"
+    keras_path.parent.mkdir(parents=True, exist_ok=True)
+    model.save(keras_path)
+    rng = np.random.default_rng(settings.seed)
+    pick = rng.choice(len(train_set.x), size=min(settings.representative, len(train_set.x)), replace=False)
+    export_int8(model, train_set.x[pick], out)
+    parameters, trainable = count_parameters(model)
+    sidecar: dict[str, Any] = {
+        "format": SIDECAR_FORMAT,
+        "handd_version": __version__,
+        "architecture": settings.arch,
+        "labels": list(LABELS),
+        "feature": params.to_dict(),
+        "parameters": parameters,
+        "trainable_parameters": trainable,
+        "seed": settings.seed,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "training": {
+            **asdict(settings),
+            "unknown_bias": unknown_bias,
+            "epochs_run": len(history["loss"]),
+            "minutes": round((time.monotonic() - started) / 60, 1),
+        },
+        "training_data": {
+            "folder": str(data_dir),
+            "sources": sorted({clip.source for clip in dataset.clips}),
+            "split": {name: data.summary(dataset.select(name)) for name in data.SPLITS},
+            "synthetic": data.summary(synthetic) if synthetic else {"clips": 0},
+            "augmented_copies_per_training_clip": settings.copies,
+            "validation_and_test": "real speech only, speakers disjoint from training",
+        },
+    }
+    sidecar.update(_quantization_entries(out))
+    write_sidecar(out, sidecar)
+    classifier = Classifier.load(out)
+    metrics: dict[str, Any] = {"float": {}, "int8": {}}
+    report = evaluate.Report(title=f"{settings.arch} ({out.name})")
+    for name, split_set in (("val", val_set), ("test", test_set)):
+        if not len(split_set.y):
+            continue
+        float_probs = model.predict(split_set.x[..., None], batch_size=256, verbose=0)
+        int8_probs = evaluate.int8_scores(classifier, split_set.x)
+        metrics["float"][name] = evaluate.metrics(split_set.y, float_probs)
+        metrics["int8"][name] = evaluate.metrics(split_set.y, int8_probs)
+        report.add(name, "float", split_set.y, float_probs, split_set.sources)
+        report.add(name, "int8", split_set.y, int8_probs, split_set.sources)
+    sidecar["metrics"] = metrics
+    sidecar["training"]["minutes"] = round((time.monotonic() - started) / 60, 1)
+    write_sidecar(out, sidecar)
+    folder = report_dir or out.parent / f"{out.stem}-report"
+    report.history = history
+    text = report.write(folder)
+    print(text, flush=True)
+    return RunResult(sidecar, model, val_set, test_set)
+
+
+# ---------------------------------------------------------------------------------------------- features
+
+
+def feature_set(
+    clips: Sequence[Clip],
+    params: FeatureParams,
+    cache: Path,
+    settings: TrainSettings,
+    augment_cfg: AugmentSettings,
+    noise: list[npt.NDArray[np.float64]],
+    augmented: bool,
+) -> FeatureSet:
+    """Features of ``clips`` (augmented copies for training, clean windows otherwise), cached on disk."""
+    copies = settings.copies if augmented else 1
+    key = _cache_key(clips, params, augment_cfg if augmented else None, copies, settings.seed)
+    path = cache / "features" / f"{key}.npz"
+    sources = [clip.source for clip in clips for _ in range(copies)]
+    if path.is_file():
+        stored = np.load(path)
+        return FeatureSet(stored["x"].astype(np.float32), stored["y"], sources)
+    jobs = [(i, clip.path, augmented, copies) for i, clip in enumerate(clips)]
+    global _WORKER
+    _WORKER = (params, Augmenter(augment_cfg, noise), settings.seed)
+    rows, cols = params.shape
+    x = np.zeros((len(clips) * copies, rows, cols), np.float16)
+    if settings.processes > 1 and len(jobs) > 50:
+        import multiprocessing
+
+        with multiprocessing.get_context("fork").Pool(settings.processes) as pool:
+            results = pool.imap(_features_of, jobs, chunksize=32)
+            for i, block in enumerate(results):
+                x[i * copies : (i + 1) * copies] = block
+    else:
+        for i, job in enumerate(jobs):
+            x[i * copies : (i + 1) * copies] = _features_of(job)
+    y = np.repeat(np.array([LABELS.index(clip.label) for clip in clips], np.int64), copies)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path.with_suffix(".part.npz"), x=x, y=y)
+    path.with_suffix(".part.npz").replace(path)
+    return FeatureSet(x.astype(np.float32), y, sources)
+
+
+_WORKER: tuple[FeatureParams, Augmenter, int] | None = None
+
+
+def _features_of(job: tuple[int, Path, bool, int]) -> npt.NDArray[np.float16]:
+    index, path, augmented, copies = job
+    assert _WORKER is not None
+    params, augmenter, seed = _WORKER
+    try:
+        samples = wavfile.read(path)
+    except AudioError as error:
+        raise TrainingError(str(error)) from error
+    out = np.zeros((copies, *params.shape), np.float16)
+    rng = np.random.default_rng([seed, index])
+    for copy in range(copies):
+        window = augmenter(samples, rng) if augmented else wavfile.one_second(samples)
+        out[copy] = features.compute(window, params)
+    return out
+
+
+def _cache_key(
+    clips: Sequence[Clip], params: FeatureParams, augment_cfg: AugmentSettings | None, copies: int, seed: int
+) -> str:
+    digest = hashlib.sha1()
+    digest.update(
+        json.dumps(
+            [params.to_dict(), asdict(augment_cfg) if augment_cfg else None, copies, seed, "v2"],
+            sort_keys=True,
+        ).encode()
+    )
+    for clip in clips:
+        stat = clip.path.stat()
+        digest.update(f"{clip.path}|{stat.st_size}|{stat.st_mtime_ns}|{clip.label}\n".encode())
+    return digest.hexdigest()[:20]
+
+
+def spec_augment_batch(
+    x: npt.NDArray[np.float32], rng: np.random.Generator, max_freq: int, max_time: int, masks: int = 2
+) -> npt.NDArray[np.float32]:
+    """SpecAugment on a whole array at once: ``masks`` frequency and time masks per feature, mean-filled."""
+    n, rows, cols = x.shape
+    out = x.copy()
+    fill = x.mean(axis=(1, 2), keepdims=True)
+    row_index = np.arange(rows)[None, :, None]
+    col_index = np.arange(cols)[None, None, :]
+    mask = np.zeros((n, rows, cols), bool)
+    for _ in range(masks):
+        width = rng.integers(0, max_freq + 1, (n, 1, 1))
+        start = rng.integers(0, rows - max_freq, (n, 1, 1))
+        mask |= (row_index >= start) & (row_index < start + width)
+        width = rng.integers(0, max_time + 1, (n, 1, 1))
+        start = rng.integers(0, cols - max_time, (n, 1, 1))
+        mask |= (col_index >= start) & (col_index < start + width)
+    return np.where(mask, fill, out).astype(np.float32)
+
+
+# ------------------------------------------------------------------------------------------------ models
+
+
+def build_model(arch: str, shape: tuple[int, int], mean: float, std: float) -> Any:
+    """The Keras model; ``mean``/``std`` of the training features are folded into its first layer."""
+    import keras
+
+    inputs = keras.Input((*shape, 1), name="feature")
+    # Normalization lives in the model (a constant affine, no weights): the sidecar's feature is the raw one.
+    x = keras.layers.Rescaling(1.0 / std, offset=-mean / std, name="normalize")(inputs)
+    if arch == "paper":
+        outputs = _paper_layers(x)
+    elif arch == "kws":
+        outputs = _kws_layers(x)
+    else:
+        raise TrainingError(f"architecture {arch!r} is not one of {', '.join(ARCHITECTURES)}")
+    return keras.Model(inputs, outputs, name=arch)
+
+
+def _paper_layers(x: Any) -> Any:
+    """The paper's Table I: 129x71 -> 120x65x8 -> 17x13x8 -> 11x9x32 -> 2x3x32 -> 192 -> 64 -> 9."""
+    from keras import layers
+
+    x = layers.Conv2D(8, (10, 7), activation="relu", name="conv1")(x)
+    x = layers.MaxPooling2D((7, 5), name="pool1")(x)
+    x = layers.BatchNormalization(momentum=BN_MOMENTUM, name="bn1")(x)
+    x = layers.Conv2D(32, (7, 5), activation="relu", name="conv2")(x)
+    x = layers.MaxPooling2D((5, 3), name="pool2")(x)
+    x = layers.BatchNormalization(momentum=BN_MOMENTUM, name="bn2")(x)
+    x = layers.Flatten(name="flatten")(x)
+    x = layers.Dense(64, activation="relu", name="dense1")(x)
+    x = layers.Dropout(0.3, name="dropout")(x)
+    return layers.Dense(len(LABELS), activation="softmax", name="scores")(x)
+
+
+KWS_CHANNELS = 64
+BN_MOMENTUM = 0.9
+"""Faster than Keras's 0.99, so the moving statistics are right after a short run too."""
+KWS_BLOCKS = ((2, 2), (1, 1), (1, 1), (1, 1), (1, 1))
+"""Depthwise-separable blocks as (frequency stride, time stride)."""
+
+
+def _kws_layers(x: Any) -> Any:
+    """DS-CNN (Zhang et al. 2017, "Hello Edge") sized for <= 1 ms here: a strided 10x4 convolution, five
+    depthwise-separable blocks (the first one strided, so they all run on 10x25), average pool, dense."""
+    from keras import layers
+
+    x = layers.Conv2D(KWS_CHANNELS, (10, 4), strides=(2, 2), padding="same", use_bias=False, name="conv")(x)
+    x = layers.BatchNormalization(momentum=BN_MOMENTUM, name="conv_bn")(x)
+    x = layers.ReLU(name="conv_relu")(x)
+    for i, strides in enumerate(KWS_BLOCKS):
+        x = layers.DepthwiseConv2D((3, 3), strides=strides, padding="same", use_bias=False, name=f"dw{i}")(x)
+        x = layers.BatchNormalization(momentum=BN_MOMENTUM, name=f"dw{i}_bn")(x)
+        x = layers.ReLU(name=f"dw{i}_relu")(x)
+        x = layers.Conv2D(KWS_CHANNELS, (1, 1), use_bias=False, name=f"pw{i}")(x)
+        x = layers.BatchNormalization(momentum=BN_MOMENTUM, name=f"pw{i}_bn")(x)
+        x = layers.ReLU(name=f"pw{i}_relu")(x)
+    x = layers.GlobalAveragePooling2D(name="pool")(x)
+    x = layers.Dropout(0.2, name="dropout")(x)
+    return layers.Dense(len(LABELS), activation="softmax", name="scores")(x)
+
+
+def count_parameters(model: Any) -> tuple[int, int]:
+    """(all, trainable) parameters of a Keras model."""
+    trainable = int(sum(int(np.prod(w.shape)) for w in model.trainable_weights))
+    total = trainable + int(sum(int(np.prod(w.shape)) for w in model.non_trainable_weights))
+    return total, trainable
+
+
+def _class_weights(y: npt.NDArray[np.int64]) -> dict[int, float]:
+    """Square root of the balanced weights: rare commands count more, without drowning ``unknown``.
+
+    (Fully balanced weights were tried: they push so hard towards the commands that the unknown bias needed
+    afterwards costs more command recall than it saves.)
+    """
+    counts = np.bincount(y, minlength=len(LABELS)).astype(np.float64)
+    weights = np.where(counts > 0, np.sqrt(counts.sum() / (len(LABELS) * np.maximum(counts, 1))), 0.0)
+    return {i: float(w) for i, w in enumerate(weights)}
+
+
+def unknown_bias_for(
+    probs: npt.NDArray[np.float32], y: npt.NDArray[np.int64], target: float
+) -> tuple[float, dict[str, Any]]:
+    """The bias for the ``unknown`` logit that keeps unknown-accepted at or below ``target`` with the best
+    balanced accuracy (or, if no bias reaches the target, the lowest unknown-accepted), and its scores."""
+    unknown = LABELS.index("unknown")
+    log_probs = np.log(np.maximum(probs, 1e-9))
+    best: tuple[bool, float, float] | None = None
+    chosen: tuple[float, dict[str, Any]] = (0.0, {})
+    for bias in np.arange(0.0, 8.01, 0.25):
+        shifted = log_probs.copy()
+        shifted[:, unknown] += bias
+        shifted = np.exp(shifted - shifted.max(axis=1, keepdims=True))
+        scores = evaluate.scores_of(y, evaluate.decide(shifted / shifted.sum(axis=1, keepdims=True)))
+        reached = scores["unknown_accepted"] <= target
+        key = (reached, scores["balanced_accuracy"] if reached else -scores["unknown_accepted"], -bias)
+        if best is None or key > best:
+            best, chosen = key, (float(bias), scores)
+    return chosen
+
+
+def calibrate_unknown(model: Any, val_set: FeatureSet, target: float) -> float:
+    """Add `unknown_bias_for` the validation set to the last layer's ``unknown`` bias; returns the bias.
+
+    The class weights trade unknown rejection for command recall; this moves that trade to where the
+    daemon needs it, on validation speakers only, inside the model (so the int8 export carries it).
+    """
+    probs = model.predict(val_set.x[..., None], batch_size=256, verbose=0)
+    bias, scores = unknown_bias_for(probs, val_set.y, target)
+    layer = model.get_layer("scores")
+    kernel, offsets = layer.get_weights()
+    offsets[LABELS.index("unknown")] += bias
+    layer.set_weights([kernel, offsets])
+    print(
+        f"unknown bias {bias:.2f}: val balanced accuracy {scores['balanced_accuracy']:.4f}, "
+        f"unknown accepted {scores['unknown_accepted']:.4f}",
+        flush=True,
+    )
+    return bias
+
+
+def fit(
+    train_set: FeatureSet, val_set: FeatureSet, params: FeatureParams, settings: TrainSettings, started: float
+) -> tuple[Any, dict[str, list[float]]]:
+    """Train with Adam and early stopping on calibrated validation balanced accuracy; best weights kept."""
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    import keras
+    import tensorflow as tf
+
+    keras.utils.set_random_seed(settings.seed)
+    tf.config.experimental.enable_op_determinism()
+    mean, std = float(train_set.x.mean()), float(train_set.x.std())
+    model = build_model(settings.arch, params.shape, mean, std)
+    steps = settings.epochs * int(np.ceil(len(train_set.y) / settings.batch_size))
+    schedule = keras.optimizers.schedules.CosineDecay(settings.learning_rate, steps, alpha=0.05)
+    model.compile(
+        optimizer=keras.optimizers.Adam(schedule),
+        loss="sparse_categorical_crossentropy",
+        metrics=["accuracy"],
+    )
+    weights = _class_weights(train_set.y)
+    sample_weight = np.array([weights[int(label)] for label in train_set.y], np.float32)
+    rng = np.random.default_rng(settings.seed)
+    rows, cols = params.shape
+    history: dict[str, list[float]] = {
+        k: [] for k in ("loss", "accuracy", "val_loss", "val_accuracy", "val_balanced_accuracy")
+    }
+    best_score, best_weights, best_epoch = -1.0, model.get_weights(), 0
+    best_raw, improved_epoch = -1.0, 0
+    val_x = val_set.x[..., None]
+    for epoch in range(1, settings.epochs + 1):
+        t0 = time.monotonic()
+        x = train_set.x
+        if settings.spec_augment:
+            x = spec_augment_batch(x, rng, max_freq=max(1, rows // 8), max_time=max(1, cols // 8))
+        result = model.fit(
+            x[..., None],
+            train_set.y,
+            sample_weight=sample_weight,
+            batch_size=settings.batch_size,
+            epochs=1,
+            shuffle=True,
+            verbose=0,
+        )
+        probs = model.predict(val_x, batch_size=256, verbose=0)
+        val_loss = float(np.mean(-np.log(np.maximum(probs[np.arange(len(val_set.y)), val_set.y], 1e-7))))
+        val_metrics = evaluate.metrics(val_set.y, probs)
+        history["loss"].append(float(result.history["loss"][-1]))
+        history["accuracy"].append(float(result.history["accuracy"][-1]))
+        history["val_loss"].append(val_loss)
+        history["val_accuracy"].append(float(val_metrics["accuracy"]))
+        history["val_balanced_accuracy"].append(float(val_metrics["balanced_accuracy"]))
+        # The epoch kept is the one best at what the shipped model must do: balanced accuracy once the
+        # unknown bias holds unknown-accepted to its target.
+        bias, calibrated = unknown_bias_for(probs, val_set.y, settings.unknown_accepted_target)
+        score = float(calibrated["balanced_accuracy"])
+        marker = ""
+        if score > best_score:
+            best_score, best_weights, best_epoch, marker = score, model.get_weights(), epoch, " *"
+            improved_epoch = epoch
+        if val_metrics["balanced_accuracy"] > best_raw:
+            # The calibrated score is noisy while the model is weak: still learning counts as progress.
+            best_raw, improved_epoch = float(val_metrics["balanced_accuracy"]), epoch
+        print(
+            f"epoch {epoch:3d}/{settings.epochs}  loss {history['loss'][-1]:.4f}"
+            f"  acc {history['accuracy'][-1]:.4f}  val_loss {val_loss:.4f}"
+            f"  val_acc {val_metrics['accuracy']:.4f}  val_bal_acc {val_metrics['balanced_accuracy']:.4f}"
+            f"  val_unknown_accepted {val_metrics['unknown_accepted']:.4f}"
+            f"  calibrated_bal_acc {score:.4f} (bias {bias:.2f})"
+            f"  {time.monotonic() - t0:.0f} s{marker}",
+            flush=True,
+        )
+        if epoch - improved_epoch >= settings.patience:
+            print(
+                f"early stop: no better validation balanced accuracy since epoch {improved_epoch}", flush=True
+            )
+            break
+        if (time.monotonic() - started) / 60 > settings.max_minutes:
+            print(f"time box: stopping after {settings.max_minutes} minutes", flush=True)
+            break
+    model.set_weights(best_weights)
+    print(f"kept epoch {best_epoch} (calibrated validation balanced accuracy {best_score:.4f})", flush=True)
+    return model, history
+
+
+# ------------------------------------------------------------------------------------------------ export
+
+
+def export_int8(model: Any, representative: npt.NDArray[np.float32], out: Path) -> None:
+    """Full-integer int8 TFLite (int8 input and output), calibrated on ``representative`` features."""
+    import tensorflow as tf
+
+    def samples() -> Any:
+        for feature in representative:
+            yield [feature[None, ..., None].astype(np.float32)]
+
+    converter = tf.lite.TFLiteConverter.from_keras_model(model)
+    converter.optimizations = [tf.lite.Optimize.DEFAULT]
+    converter.representative_dataset = samples
+    converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
+    converter.inference_input_type = tf.int8
+    converter.inference_output_type = tf.int8
+    blob = converter.convert()
+    partial = out.with_suffix(".part")
+    partial.write_bytes(blob)
+    partial.replace(out)
+
+
+def _quantization_entries(model_path: Path) -> dict[str, Any]:
+    from handd.classifier import make_interpreter
+
+    interpreter = make_interpreter(model_path)
+    entries: dict[str, Any] = {}
+    for what, detail in (
+        ("input", interpreter.get_input_details()[0]),
+        ("output", interpreter.get_output_details()[0]),
+    ):
+        scale, zero_point = detail["quantization"]
+        entries[what] = {
+            "shape": [int(d) for d in detail["shape"]],
+            "quantization": {
+                "dtype": np.dtype(detail["dtype"]).name,
+                "scale": float(scale),
+                "zero_point": int(zero_point),
+            },
+        }
+    entries["tflite_sha256"] = sha256_of(model_path)
+    return entries
+
+
+def write_sidecar(model_path: Path, sidecar: dict[str, Any]) -> Path:
+    """``model_path``'s sidecar, written atomically (the sha256 is taken from the file as it is now)."""
+    sidecar = {**sidecar, "tflite_sha256": sha256_of(model_path)}
+    path = sidecar_path(model_path)
+    partial = path.with_suffix(".part")
+    partial.write_text(json.dumps(sidecar, indent=2) + "\n")
+    partial.replace(path)
+    return path
+
+
+def quick_settings(**changes: Any) -> TrainSettings:
+    """`TrainSettings` with some fields changed (for tests and experiments)."""
+    return replace(TrainSettings(), **changes)

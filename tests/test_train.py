@@ -1,0 +1,137 @@
+"""Training smoke test on a tiny generated set -> int8 export -> Classifier.load -> agrees with Keras.
+
+Also: the paper model is the paper's Table I (22,657 parameters), the shipped design stays under 100k.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("tensorflow")
+
+from handd import evaluate, features, train, wavfile
+from handd.classifier import LABELS, Classifier
+
+RATE = 16000
+
+
+def _word(label_index: int, speaker: int, take: int) -> np.ndarray:
+    """A toy 'word': two tones whose pitches depend on the label, a little different per speaker and take."""
+    rng = np.random.default_rng([label_index, speaker, take])
+    seconds = 0.5 + 0.1 * rng.random()
+    t = np.arange(int(RATE * seconds)) / RATE
+    base = 300 * (1 + label_index) * (1 + 0.03 * speaker)
+    tone = np.sin(2 * np.pi * base * t) + 0.5 * np.sin(2 * np.pi * (base * 1.5 + 200 * t) * t)
+    envelope = np.sin(np.pi * t / seconds)
+    return 6000 * tone * envelope + rng.standard_normal(t.size) * 30
+
+
+@pytest.fixture(scope="module")
+def toy_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("toy")
+    rows = []
+    for speaker in range(5):  # 5 speakers of one source: 3 train, 1 val, 1 test
+        for index, label in enumerate(LABELS):
+            for take in range(3):
+                relative = f"{label}/s{speaker}_{take}.wav"
+                (root / label).mkdir(exist_ok=True)
+                wavfile.write(root / relative, _word(index, speaker, take))
+                rows.append(
+                    {
+                        "path": relative,
+                        "label": label,
+                        "word": label,
+                        "source": "toy",
+                        "speaker": f"s{speaker}",
+                    }
+                )
+    (root / "_background_noise_").mkdir()
+    wavfile.write(
+        root / "_background_noise_" / "hiss.wav", np.random.default_rng(0).standard_normal(3 * RATE) * 300
+    )
+    with (root / "manifest.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return root
+
+
+def test_paper_model_is_table_one() -> None:
+    model = train.build_model("paper", features.PAPER.shape, 0.0, 1.0)
+    assert train.count_parameters(model) == (train.PAPER_PARAMETERS, 22577) == (22657, 22577)
+    shapes = {layer.name: tuple(layer.output.shape[1:]) for layer in model.layers}
+    assert shapes["conv1"] == (120, 65, 8)
+    assert shapes["pool1"] == (17, 13, 8)
+    assert shapes["conv2"] == (11, 9, 32)
+    assert shapes["pool2"] == (2, 3, 32)
+    assert shapes["flatten"] == (192,)
+    assert shapes["scores"] == (len(LABELS),)
+
+
+def test_shipped_design_is_under_100k_parameters() -> None:
+    total, _ = train.count_parameters(train.build_model("kws", features.LOGMEL.shape, 0.0, 1.0))
+    assert total <= 100_000
+
+
+def test_train_export_load_and_agree(toy_folder: Path, tmp_path: Path) -> None:
+    out = tmp_path / "models" / "toy.tflite"
+    settings = train.quick_settings(
+        arch="kws",
+        epochs=8,
+        copies=2,
+        batch_size=8,
+        patience=8,
+        synth=False,
+        processes=1,
+        representative=60,
+        learning_rate=5e-3,
+    )
+    result = train.run(toy_folder, out, settings, tmp_path / "cache")
+
+    sidecar = json.loads(out.with_suffix(".json").read_text())
+    assert sidecar == result.sidecar | {"tflite_sha256": sidecar["tflite_sha256"]}
+    assert sidecar["format"] == "handd-model/1" and sidecar["labels"] == list(LABELS)
+    assert sidecar["feature"] == features.LOGMEL.to_dict()
+    assert (
+        sidecar["input"]["quantization"]["dtype"] == "int8"
+        and sidecar["output"]["quantization"]["dtype"] == "int8"
+    )
+    assert sidecar["input"]["shape"] == [1, 40, 98, 1]
+    assert sidecar["architecture"] == "kws" and sidecar["parameters"] > sidecar["trainable_parameters"] > 0
+    split = sidecar["training_data"]["split"]
+    assert (split["train"]["speakers"], split["val"]["speakers"], split["test"]["speakers"]) == (3, 1, 1)
+    for variant in ("float", "int8"):
+        for name in ("val", "test"):
+            assert 0.0 <= sidecar["metrics"][variant][name]["balanced_accuracy"] <= 1.0
+            assert set(sidecar["metrics"][variant][name]["at_threshold"]) == {"0.5", "0.7"}
+    report = out.parent / "toy-report"
+    assert (report / "summary.md").is_file() and (report / "curves.png").is_file()
+
+    classifier = Classifier.load(out)
+    x = np.concatenate([result.val.x, result.test.x])
+    keras_probs = result.model.predict(x[..., None], verbose=0)
+    int8_probs = evaluate.int8_scores(classifier, x)
+    assert np.abs(keras_probs - int8_probs).max() < 0.1
+    decided = np.abs(np.sort(keras_probs, axis=1)[:, -1] - np.sort(keras_probs, axis=1)[:, -2]) > 0.1
+    assert decided.sum() > len(x) // 2, "the toy model should be sure about most clips"
+    agree = np.argmax(keras_probs, axis=1) == np.argmax(int8_probs, axis=1)
+    assert agree[decided].all()
+
+    # The same audio through Classifier.classify (features from the waveform) gives the same answer.
+    clip = wavfile.one_second(wavfile.read(toy_folder / "two" / "s0_0.wav"))
+    direct = classifier.classify(clip)
+    assert direct.scores == classifier.predict(features.compute(clip, features.LOGMEL)).scores
+
+
+def test_spec_augment_batch_masks_each_feature_differently() -> None:
+    x = np.random.default_rng(0).standard_normal((4, 40, 98)).astype(np.float32)
+    masked = train.spec_augment_batch(x, np.random.default_rng(1), max_freq=5, max_time=12)
+    assert masked.shape == x.shape
+    changed = masked != x
+    assert changed.any(axis=(1, 2)).sum() >= 3
+    assert not all(np.array_equal(changed[0], changed[i]) for i in range(1, 4))
