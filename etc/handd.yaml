@@ -39,6 +39,9 @@ trigger:
   margin_db: 9.0
   # frames quieter than this are never speech, dBFS
   min_level_dbfs: -60.0
+  # an utterance also ends once frames stay this far below its loudest frame, dB (keeps the latency low
+  # when the noise after a word is uneven)
+  release_below_peak_db: 20.0
   # quiet 10 ms frames that end an utterance (each adds 10 ms of latency)
   hangover_frames: 12
   # shorter sounds are ignored, s

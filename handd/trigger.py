@@ -61,6 +61,9 @@ class TriggerSettings:
     release_margin_db: float = setting(
         4.0, "speech goes on while frames stay this far above the floor, dB", min=0.0, max=60.0
     )
+    release_below_peak_db: float = setting(
+        20.0, "speech also ends once frames stay this far below the utterance's loudest frame, dB", min=6.0
+    )
     min_level_dbfs: float = setting(-60.0, "frames quieter than this are never speech, dBFS", max=0.0)
     floor_rise_db_per_s: float = setting(
         2.0, "how fast the noise floor may rise towards louder frames, dB/s", min=0.01, max=100.0
@@ -235,7 +238,12 @@ class Trigger:
             self._update_floor(level, floor)
         above = level - floor
         loud = audible and above > s.margin_db
-        on = audible and above > s.release_margin_db
+        # Speech goes on while it stays above the floor and within release_below_peak_db of the utterance's
+        # loudest frame: a word's end is found even when the noise after it fluctuates above the floor.
+        release = s.release_margin_db
+        if self._state == self._SPEECH:
+            release = max(release, self._peak_db - s.release_below_peak_db)
+        on = audible and above > release
         weight = 10.0 ** (level / 10.0) - 10.0 ** (floor / 10.0)
 
         if self._state == self._IDLE:

@@ -315,3 +315,19 @@ def test_bad_input_and_settings_are_refused() -> None:
         build(TriggerSettings, {"placement": "middle"}, "trigger")
     s = build(TriggerSettings, {"hangover_frames": 20, "placement": "onset"}, "trigger")
     assert dataclasses.replace(s, hangover_frames=12) == TriggerSettings(placement="onset")
+
+
+def test_a_loud_word_ends_on_time_even_when_the_noise_after_it_rises() -> None:
+    # A word at 30 dB SNR, then the background steps up 6 dB (above floor + release margin, but far below
+    # the word): the utterance still ends with the word, not when the floor has caught up with the noise.
+    rng = np.random.default_rng(5)
+    quiet = white(3.0, 30.0, rng)
+    louder = white(3.0, 60.0, rng)
+    word = voiced_burst(0.4, rng) * 30.0 * 10 ** (30 / 20)
+    audio, spans = mix(np.concatenate([quiet, louder]), [(2.6, word)])
+    windows = run(Trigger(), audio)
+    assert len(windows) == 1
+    end_s = spans[0][1] / SR
+    settings = TriggerSettings()
+    assert windows[0].speech_end_t <= end_s + 0.03
+    assert windows[0].decided_t <= end_s + settings.hangover_frames * settings.frame_ms / 1000 + 0.05
