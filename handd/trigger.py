@@ -146,7 +146,7 @@ class _Utterance:
 class Trigger:
     """Speech segmentation and window placement; see the module docstring."""
 
-    _IDLE, _SPEECH, _OVERLONG = 0, 1, 2
+    _IDLE, _SPEECH, _OVERLONG, _TAIL = 0, 1, 2, 3
 
     def __init__(self, settings: TriggerSettings | None = None, emit: Emit | None = None) -> None:
         from scipy.signal import butter, sosfilt
@@ -180,6 +180,8 @@ class Trigger:
         self._state = self._IDLE
         self._loud_run: list[tuple[float, float, float]] = []  # (frame start s, weight, level above floor)
         self._quiet = 0
+        self._quiet_floor = 0
+        """Frames in a row below the floor-based release (the sound, not just the word, is over)."""
         self._speech_start = 0.0
         self._speech_end = 0.0
         self._weight_sum = 0.0
@@ -240,10 +242,10 @@ class Trigger:
         loud = audible and above > s.margin_db
         # Speech goes on while it stays above the floor and within release_below_peak_db of the utterance's
         # loudest frame: a word's end is found even when the noise after it fluctuates above the floor.
-        release = s.release_margin_db
+        sounding = audible and above > s.release_margin_db
+        on = sounding
         if self._state == self._SPEECH:
-            release = max(release, self._peak_db - s.release_below_peak_db)
-        on = audible and above > release
+            on = sounding and above > self._peak_db - s.release_below_peak_db
         weight = 10.0 ** (level / 10.0) - 10.0 ** (floor / 10.0)
 
         if self._state == self._IDLE:
@@ -260,16 +262,21 @@ class Trigger:
                 self._accumulate(start, w, a)
             self._loud_run.clear()
             self._speech_end = frame_end
-            self._quiet = 0
+            self._quiet = self._quiet_floor = 0
         elif self._state == self._SPEECH:
             if on:
                 self._accumulate(frame_start, weight, above)
                 self._speech_end = frame_end
-                self._quiet = 0
+                self._quiet = self._quiet_floor = 0
             else:
                 self._quiet += 1
+                self._quiet_floor = 0 if sounding else self._quiet_floor + 1
                 if self._quiet >= s.hangover_frames:
-                    self._state = self._IDLE
+                    # Ended below its peak but still above the floor (a weak final fricative, a noisy
+                    # room): no new utterance starts until that sound is over.
+                    done = self._quiet_floor >= s.hangover_frames
+                    self._state = self._IDLE if done else self._TAIL
+                    self._quiet = self._quiet_floor
                     self._finish("end", frame_end, windows)
                     return
             if frame_end - self._speech_start >= s.max_speech_s - 1e-9:
@@ -277,8 +284,8 @@ class Trigger:
                 self._quiet = 0
                 self._speech_end = frame_end
                 self._finish("max_speech", frame_end, windows)
-        else:  # overlong: wait for the sound to end before listening again
-            self._quiet = 0 if on else self._quiet + 1
+        else:  # overlong or tail: wait for the sound to end before listening again
+            self._quiet = 0 if sounding else self._quiet + 1
             if self._quiet >= s.hangover_frames:
                 self._state = self._IDLE
 
