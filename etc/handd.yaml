@@ -31,8 +31,9 @@ model:
   path: /opt/handd/share/handd/models/kws.tflite
   # TFLite interpreter threads (1 is enough: about a millisecond per utterance)
   threads: 1
-  # XNNPACK delegate; measured slower than the built-in int8 kernels (see bench/results/REPORT.md)
-  xnnpack: false
+  # XNNPACK delegate: 3x faster for the shipped kws int8 model here, but slower for the paper model
+  # (set false for it); see bench/results/REPORT.md
+  xnnpack: true
 
 trigger:
   # speech starts this far above the adaptive noise floor, dB (raise it in a loud place)

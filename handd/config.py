@@ -48,7 +48,10 @@ class ModelConfig:
 
     path: str = setting(str(DEFAULT_MODEL), "the .tflite file; its .json sidecar must sit beside it")
     threads: int = setting(1, "TFLite interpreter threads", min=1, max=8)
-    xnnpack: bool = setting(False, "use the XNNPACK delegate (measured slower for int8 here: see bench)")
+    xnnpack: bool = setting(
+        True,
+        "use the XNNPACK delegate (3x faster for the shipped kws int8 model, slower for paper: see bench)",
+    )
 
 
 @dataclass(frozen=True)
