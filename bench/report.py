@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from bench import accuracy, common, daemon_bench, peers, stages
+from handd.evaluate import draw_confusion
 
 PARTS = ("stages", "accuracy", "peers", "daemon")
 
@@ -76,28 +77,8 @@ def plot_confusions(results: dict[str, dict[str, Any]], path: Path) -> bool:
     columns = min(3, len(panels))
     rows = (len(panels) + columns - 1) // columns
     fig, axes = plt.subplots(rows, columns, figsize=(4.6 * columns, 4.4 * rows + 0.4), squeeze=False)
-    labels = list(common.LABELS)
     for ax, (title, matrix, _) in zip(axes.flat, panels, strict=False):
-        counts = np.array(matrix)
-        share = counts / np.maximum(counts.sum(axis=1, keepdims=True), 1)
-        ax.imshow(share, cmap="Blues", vmin=0, vmax=1)
-        ax.set_xticks(range(len(labels)), labels, rotation=60, fontsize=7)
-        ax.set_yticks(range(len(labels)), labels, fontsize=7)
-        ax.set_xlabel("predicted", fontsize=8)
-        ax.set_ylabel("true", fontsize=8)
-        ax.set_title(title, fontsize=8)
-        for i in range(len(labels)):
-            for j in range(len(labels)):
-                if counts[i, j]:
-                    ax.text(
-                        j,
-                        i,
-                        str(counts[i, j]),
-                        ha="center",
-                        va="center",
-                        fontsize=6,
-                        color="white" if share[i, j] > 0.5 else "black",
-                    )
+        draw_confusion(ax, np.array(matrix), title, font_size=8)
     for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
     fig.suptitle("Confusion matrices (rows: true label; colour: share of the row)", fontsize=10)

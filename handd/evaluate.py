@@ -176,29 +176,29 @@ def plot_confusion(matrix: npt.NDArray[np.int64], title: str, path: Path) -> Non
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    share = matrix / np.maximum(matrix.sum(axis=1, keepdims=True), 1)
     fig, ax = plt.subplots(figsize=(7, 6))
-    ax.imshow(share, cmap="Blues", vmin=0, vmax=1)
-    ax.set_xticks(range(len(LABELS)), LABELS, rotation=45)
-    ax.set_yticks(range(len(LABELS)), LABELS)
-    ax.set_xlabel("predicted")
-    ax.set_ylabel("true")
-    ax.set_title(title, fontsize=10)
-    for i in range(len(LABELS)):
-        for j in range(len(LABELS)):
-            if matrix[i, j]:
-                ax.text(
-                    j,
-                    i,
-                    str(matrix[i, j]),
-                    ha="center",
-                    va="center",
-                    fontsize=8,
-                    color="white" if share[i, j] > 0.5 else "black",
-                )
+    draw_confusion(ax, matrix, title)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def draw_confusion(ax: Any, matrix: npt.NDArray[np.int64], title: str, font_size: float = 10) -> None:
+    """A confusion matrix on a matplotlib axis: colour is the share of the row, numbers are counts."""
+    share = matrix / np.maximum(matrix.sum(axis=1, keepdims=True), 1)
+    ax.imshow(share, cmap="Blues", vmin=0, vmax=1)
+    ax.set_xticks(range(len(LABELS)), LABELS, rotation=45 if font_size >= 9 else 60, fontsize=font_size - 2)
+    ax.set_yticks(range(len(LABELS)), LABELS, fontsize=font_size - 2)
+    ax.set_xlabel("predicted", fontsize=font_size - 1)
+    ax.set_ylabel("true", fontsize=font_size - 1)
+    ax.set_title(title, fontsize=font_size)
+    for i in range(len(LABELS)):
+        for j in range(len(LABELS)):
+            if matrix[i, j]:
+                color = "white" if share[i, j] > 0.5 else "black"
+                ax.text(
+                    j, i, str(matrix[i, j]), ha="center", va="center", fontsize=font_size - 2, color=color
+                )
 
 
 def plot_curves(history: dict[str, list[float]], title: str, path: Path) -> None:
