@@ -219,10 +219,11 @@ def test_quick_bench_writes_well_formed_results(tiny: Path, tmp_path: Path) -> N
         assert all(p["predicted"] in LABELS for p in row["predictions"])
     peers_run = sum(not s["system"].startswith("handd-") for s in side["systems"])
     assert len(side["ratios"]) == 2 * peers_run  # the shipped model's two decision rules against each peer
-    assert {r["handd"] for r in side["ratios"]} == {
-        "handd-kws (classify: top label)",
-        "handd-kws (daemon decision)",
-    }
+    if peers_run:  # without the bench extra (pocketsphinx, faster-whisper) no peer runs and none is compared
+        assert {r["handd"] for r in side["ratios"]} == {
+            "handd-kws (classify: top label)",
+            "handd-kws (daemon decision)",
+        }
 
     page = (out / "REPORT.md").read_text()
     assert "| model | threads | XNNPACK | resample |" in page
