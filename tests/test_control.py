@@ -533,7 +533,9 @@ def test_too_many_clients_are_turned_away(sock_dir: Path, hand: FakeHand) -> Non
         first, second = Client(thread.path), Client(thread.path)
         assert first.ask({"op": "ping"})["ok"] and second.ask({"op": "ping"})["ok"]
         third = Client(thread.path)
-        third.send({"op": "stop"})
+        # The server may answer and close before the request is written: the reply is still there to read.
+        with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+            third.send({"op": "stop"})
         reply = third.recv()
         assert reply is not None and reply["error"] == "too_many_clients"
         assert third.recv() is None
