@@ -87,7 +87,7 @@ class Pipeline:
         server: ControlServer | None = None
         exit_code = EXIT_OK
         try:
-            await actuator.start()  # every channel relaxed before anything else
+            relaxed = await actuator.start()  # every channel relaxed before anything else
             try:
                 model = await asyncio.to_thread(
                     Classifier.load, config.model.path, config.model.threads, config.model.xnnpack
@@ -106,6 +106,8 @@ class Pipeline:
             )
             hand.overruns = lambda: self.source.dropped
             emit.add_listener(hand.watchers.publish)
+            if not relaxed:  # the board did not answer at start: nothing may move until it does
+                hand.fault("i2c: the DAC board did not answer at start-up")
             if self.socket_path is not None:
                 server = ControlServer(
                     dataclasses.replace(config.control, socket_path=str(self.socket_path)),

@@ -246,3 +246,23 @@ def test_a_dead_i2c_bus_faults_the_hand_without_a_crash(tmp_path: Path) -> None:
     later = [r for r in seen if r["event"] == "gesture" and float(r["audio_t"]) > fault_t]  # type: ignore[arg-type]
     assert all(not any(r["pose"]) for r in later)  # type: ignore[call-overload]
     assert bus.outputs == [0] * 8
+
+
+def test_a_board_that_does_not_answer_at_start_holds_the_hand_in_fault(tmp_path: Path) -> None:
+    config = load_config(write_config(tmp_path, gestures={"start_state": "armed"}))
+    seen: list[dict[str, object]] = []
+    emit = Emitter(log=False)
+    emit.add_listener(seen.append)
+    clock = AudioClock()
+    bus = FakeLTC2605(clock=clock.now, emit=emit)
+    bus.kill()
+    source = _KillingSource(bus, clock)  # revives the bus at 20 s
+    pipeline = Pipeline(
+        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock
+    )
+    assert asyncio.run(pipeline.run()) == 0
+    events = [r["event"] for r in seen]
+    assert events.index("i2c_fault") < events.index("fault") < events.index("ready")
+    # The demo's words after start (on, three, five, two ...) never move a finger: the hand stays in fault.
+    assert not [r for r in seen if r["event"] == "gesture" and any(r["pose"])]  # type: ignore[call-overload]
+    assert bus.outputs == [0] * 8
