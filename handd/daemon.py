@@ -250,8 +250,8 @@ def main_run(config_path: Path | None, socket_path: Path | None) -> int:
     _configure_logs(config)
     clock = AudioClock()
     try:
+        source = open_source(config, emit)  # a bad recording fails here, before the bus is touched
         bus = open_bus(config, clock.now, emit)
-        source = open_source(config, emit)
     except HanddError as error:
         emit({"event": "crash", **error.context()})
         print(f"handd: {error}", file=sys.stderr)

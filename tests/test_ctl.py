@@ -1,38 +1,23 @@
-"""handctl against a live control server with the fake hand from test_control, and its display helpers."""
+"""handctl against a live control server with the fake hand of control_helpers, and its display helpers."""
 
 from __future__ import annotations
 
 import io
 import json
 import os
-import shutil
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from test_control import FakeHand, ServerThread, wait_for
+from control_helpers import FakeHand, ServerThread, wait_for
 
 from handd import ctl
 from handd.control import ControlSettings
-
-
-@pytest.fixture
-def sock_dir() -> Iterator[Path]:
-    path = Path(tempfile.mkdtemp(prefix="hc", dir="/tmp"))
-    path.chmod(0o755)
-    yield path
-    shutil.rmtree(path, ignore_errors=True)
-
-
-@pytest.fixture
-def hand() -> FakeHand:
-    return FakeHand()
 
 
 @pytest.fixture

@@ -266,3 +266,15 @@ def test_a_board_that_does_not_answer_at_start_holds_the_hand_in_fault(tmp_path:
     # The demo's words after start (on, three, five, two ...) never move a finger: the hand stays in fault.
     assert not [r for r in seen if r["event"] == "gesture" and any(r["pose"])]  # type: ignore[call-overload]
     assert bus.outputs == [0] * 8
+
+
+def test_run_with_a_corrupt_recording_names_it_and_never_touches_the_bus(tmp_path: Path) -> None:
+    wav = tmp_path / "broken.wav"
+    wav.write_bytes(b"RIFF\x00\x00\x00\x00WAVEjunk")
+    config = write_config(tmp_path, wav=wav)
+    result = subprocess.run(
+        [*HANDD, "run", "--config", str(config)], capture_output=True, text=True, timeout=60
+    )
+    assert result.returncode == 1
+    assert str(wav) in result.stderr
+    assert not [r for r in records(result.stdout) if r.get("event") == "dac"]
