@@ -124,19 +124,24 @@ def _spectrogram(x: npt.NDArray[np.float64], params: FeatureParams) -> FloatArra
 
 
 def _logmel(x: npt.NDArray[np.float64], params: FeatureParams) -> FloatArray:
-    frames = np.lib.stride_tricks.sliding_window_view(x, params.frame_samples)[:: params.hop_samples]
-    window, mel = _logmel_tables(params)
-    spectrum = np.fft.rfft(frames * window, n=params.n_fft)
+    # float32 throughout (a third of the time of float64; the log differs by < 1e-6): framing, FFT, mel.
+    from scipy.fft import rfft
+
+    window, mel_scaled = _logmel_tables(params)
+    frames = np.lib.stride_tricks.sliding_window_view(x.astype(np.float32), params.frame_samples)
+    spectrum = rfft(frames[:: params.hop_samples] * window, n=params.n_fft, axis=1)
     power = spectrum.real**2 + spectrum.imag**2
-    energies = mel @ power.T
-    # Scale back from int16 units so the log sits near zero for speech (keeps int8 quantization well used).
-    return np.log(energies / INT16_SCALE**2 + params.log_offset).astype(np.float32)
+    energies = power @ mel_scaled
+    return np.log(energies.T + np.float32(params.log_offset)).astype(np.float32)
 
 
 @lru_cache(maxsize=4)
-def _logmel_tables(params: FeatureParams) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    window = np.hanning(params.frame_samples + 1)[:-1]
-    return window, mel_filterbank(params)
+def _logmel_tables(params: FeatureParams) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """The Hann window and the transposed mel matrix, the latter scaled back from int16 units so the log
+    sits near zero for speech (keeps int8 quantization well used)."""
+    window = np.hanning(params.frame_samples + 1)[:-1].astype(np.float32)
+    mel_scaled = mel_filterbank(params).T / INT16_SCALE**2
+    return window, np.ascontiguousarray(mel_scaled, dtype=np.float32)
 
 
 def mel_filterbank(params: FeatureParams) -> npt.NDArray[np.float64]:

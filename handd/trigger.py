@@ -21,6 +21,9 @@ Per frame:
    at most ``max_wait_s`` for audio after the utterance is declared over (0: it ends where the audio
    seen so far ends, so the classifier can run at once; the window is shifted earlier to fit).
    Audio before the stream start is zeros.
+5. A word that ended below its peak (``release_below_peak_db``) while its sound goes on (a weak final
+   fricative, a noisy room) leaves a tail: no new utterance starts until that sound is over, or for at most
+   ``tail_max_s``, so noise that keeps fluctuating above the floor cannot make the trigger deaf.
 
 Frames quieter than ``min_level_dbfs`` are never speech. Frames below -85 dBFS (digital silence, a muted
 input) also leave the floor alone: they say nothing about the room's noise. The floor is learnt from the
@@ -90,6 +93,12 @@ class TriggerSettings:
     )
     placement: Literal["centre", "onset"] = setting("centre", "where the 1 s window sits on the utterance")
     pre_roll_s: float = setting(0.1, "audio kept before the speech onset, s", min=0.0, max=0.9)
+    tail_max_s: float = setting(
+        0.3,
+        "after a word, listening resumes once its sound is over or after this long, whichever is first, s",
+        min=0.0,
+        max=5.0,
+    )
     max_wait_s: float = setting(
         0.0,
         "longest the window may wait for audio after the utterance is declared over (adds latency), s",
@@ -187,6 +196,8 @@ class Trigger:
         self._weight_sum = 0.0
         self._weighted_t = 0.0
         self._peak_db = 0.0
+        self._tail_max_frames = max(1, round(s.tail_max_s / self._frame_s))
+        self._tail_frames_left = 0
 
     @property
     def samples_seen(self) -> int:
@@ -277,6 +288,7 @@ class Trigger:
                     done = self._quiet_floor >= s.hangover_frames
                     self._state = self._IDLE if done else self._TAIL
                     self._quiet = self._quiet_floor
+                    self._tail_frames_left = self._tail_max_frames
                     self._finish("end", frame_end, windows)
                     return
             if frame_end - self._speech_start >= s.max_speech_s - 1e-9:
@@ -286,6 +298,13 @@ class Trigger:
                 self._finish("max_speech", frame_end, windows)
         else:  # overlong or tail: wait for the sound to end before listening again
             self._quiet = 0 if sounding else self._quiet + 1
+            if self._state == self._TAIL:
+                # Bounded: in noise that keeps fluctuating above the floor the sound never seems to end,
+                # and an unbounded tail would swallow the next word.
+                self._tail_frames_left -= 1
+                if self._tail_frames_left <= 0:
+                    self._state = self._IDLE
+                    return
             if self._quiet >= s.hangover_frames:
                 self._state = self._IDLE
 

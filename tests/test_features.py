@@ -60,6 +60,17 @@ def test_logmel_shape_and_response(speechlike: np.ndarray) -> None:
     assert np.all(np.isfinite(got))
 
 
+def test_logmel_float32_path_equals_a_float64_reference(speechlike: np.ndarray) -> None:
+    # The definition, in float64 and plain numpy: Hann frames, |rfft|^2, mel matrix, log.
+    x = speechlike.astype(np.float64)
+    frames = np.lib.stride_tricks.sliding_window_view(x, 400)[::160] * np.hanning(401)[:-1]
+    power = np.abs(np.fft.rfft(frames, n=512)) ** 2
+    expected = np.log(features.mel_filterbank(LOGMEL) @ power.T / 32768.0**2 + 1e-10)
+    np.testing.assert_allclose(features.compute(speechlike, LOGMEL), expected, atol=1e-4)
+    silence = features.compute(np.zeros(16000, np.int16), LOGMEL)
+    np.testing.assert_allclose(silence, np.log(1e-10), rtol=1e-6)
+
+
 def test_stereo_is_refused() -> None:
     with pytest.raises(ValueError, match="mono"):
         features.compute(np.zeros((16000, 2)), PAPER)

@@ -331,3 +331,18 @@ def test_a_loud_word_ends_on_time_even_when_the_noise_after_it_rises() -> None:
     settings = TriggerSettings()
     assert windows[0].speech_end_t <= end_s + 0.03
     assert windows[0].decided_t <= end_s + settings.hangover_frames * settings.frame_ms / 1000 + 0.05
+
+
+def test_noise_that_stays_above_the_floor_after_a_word_does_not_swallow_the_next_word() -> None:
+    # The background steps up 6 dB as the first word ends (above floor + release margin until the floor
+    # catches up, seconds later): the tail after the word is bounded, so the next word still gets a window.
+    rng = np.random.default_rng(6)
+    quiet = white(3.0, 30.0, rng)
+    louder = white(5.0, 60.0, rng)
+    first = voiced_burst(0.4, rng) * 30.0 * 10 ** (30 / 20)
+    second = voiced_burst(0.4, rng) * 30.0 * 10 ** (30 / 20)
+    audio, spans = mix(np.concatenate([quiet, louder]), [(2.6, first), (4.2, second)])
+    assert_one_window_each(run(Trigger(), audio), spans, "bounded tail")
+    # The same audio with an effectively unbounded tail loses the second word: the bound is what saves it.
+    unbounded = Trigger(dataclasses.replace(TriggerSettings(), tail_max_s=5.0))
+    assert len(run(unbounded, audio)) == 1
