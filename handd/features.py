@@ -124,14 +124,14 @@ def _spectrogram(x: npt.NDArray[np.float64], params: FeatureParams) -> FloatArra
 
 
 def _logmel(x: npt.NDArray[np.float64], params: FeatureParams) -> FloatArray:
-    # float32 throughout (a third of the time of float64; the log differs by < 1e-6): framing, FFT, mel.
+    # float32 throughout (about half the time of float64; the log differs by < 1e-6): framing, FFT, mel.
     from scipy.fft import rfft
 
     window, mel_scaled = _logmel_tables(params)
     frames = np.lib.stride_tricks.sliding_window_view(x.astype(np.float32), params.frame_samples)
     spectrum = rfft(frames[:: params.hop_samples] * window, n=params.n_fft, axis=1)
     power = spectrum.real**2 + spectrum.imag**2
-    energies = power @ mel_scaled
+    energies: FloatArray = np.asarray(power @ mel_scaled, dtype=np.float32)
     return np.log(energies.T + np.float32(params.log_offset)).astype(np.float32)
 
 
