@@ -132,7 +132,8 @@ def _logmel(x: npt.NDArray[np.float64], params: FeatureParams) -> FloatArray:
     spectrum = rfft(frames[:: params.hop_samples] * window, n=params.n_fft, axis=1)
     power = spectrum.real**2 + spectrum.imag**2
     energies: FloatArray = np.asarray(power @ mel_scaled, dtype=np.float32)
-    return np.log(energies.T + np.float32(params.log_offset)).astype(np.float32)
+    logged: FloatArray = np.log(energies.T + np.float32(params.log_offset)).astype(np.float32)
+    return logged
 
 
 @lru_cache(maxsize=4)
