@@ -43,6 +43,8 @@ trigger:
   # an utterance also ends once frames stay this far below its loudest frame, dB (keeps the latency low
   # when the noise after a word is uneven)
   release_below_peak_db: 20.0
+  # after such a word, no new utterance starts until its sound is over, or for at most this long, s
+  tail_max_s: 0.3
   # quiet 10 ms frames that end an utterance (each adds 10 ms of latency)
   hangover_frames: 12
   # shorter sounds are ignored, s

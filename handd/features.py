@@ -6,7 +6,11 @@ and `check_params` refuses a sidecar whose parameters differ from what this code
 - ``spectrogram``: the paper's feature exactly, ``log(scipy.signal.spectrogram(x, fs=16000) + 1e-10)`` with
   scipy's defaults (nperseg 256, noverlap 32, Tukey 0.25 window): 129 x 71, x in int16 units.
 - ``logmel``: log mel energies, 25 ms Hann frames every 10 ms, 512-point FFT, 40 bands 20-7600 Hz:
-  40 x 98. Cheaper for the network and more robust to band-limited microphones.
+  40 x 98. Cheaper for the network and more robust to band-limited microphones. With ``floor_percentile``
+  above 0, each band is taken relative to its own noise floor in the window: minus its ``floor_percentile``
+  percentile over the 98 frames (the k-th quietest frame, k = round(p / 100 * 97)), but never minus less than
+  ``floor_min`` (about -75 dBFS of white noise), so the network sees each band's level above the window's
+  background: a stationary noise or a microphone's colouring looks the same at any level.
 """
 
 from __future__ import annotations
@@ -50,6 +54,10 @@ class FeatureParams:
     n_mels: int = 40
     f_min_hz: float = 20.0
     f_max_hz: float = 7600.0
+    floor_percentile: float = 0.0
+    """logmel only: subtract each band's noise floor, this percentile over the window's frames (0 = off)."""
+    floor_min: float = -12.0
+    """logmel only: the floor subtracted is at least this (log units of the feature)."""
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -71,11 +79,14 @@ class FeatureParams:
         params = cls(**data)
         if params.kind not in ("spectrogram", "logmel"):
             raise ModelError(source, f"feature kind {params.kind!r} is not one of spectrogram, logmel")
+        if not 0.0 <= params.floor_percentile < 100.0:
+            raise ModelError(source, f"feature floor_percentile {params.floor_percentile} is not in [0, 100)")
         return params
 
 
 PAPER = FeatureParams(kind="spectrogram")
 LOGMEL = FeatureParams(kind="logmel")
+LOGMEL_FLOOR = FeatureParams(kind="logmel", floor_percentile=20.0)
 
 
 def to_int16_units(audio: npt.NDArray[Any]) -> npt.NDArray[np.float64]:
@@ -133,6 +144,10 @@ def _logmel(x: npt.NDArray[np.float64], params: FeatureParams) -> FloatArray:
     power = spectrum.real**2 + spectrum.imag**2
     energies: FloatArray = np.asarray(power @ mel_scaled, dtype=np.float32)
     logged: FloatArray = np.log(energies.T + np.float32(params.log_offset)).astype(np.float32)
+    if params.floor_percentile > 0:
+        k = round(params.floor_percentile / 100 * (logged.shape[1] - 1))
+        floor = np.partition(logged, k, axis=1)[:, k : k + 1]
+        logged = logged - np.maximum(floor, np.float32(params.floor_min))
     return logged
 
 

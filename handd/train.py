@@ -41,7 +41,7 @@ from handd.features import FeatureParams
 from handd.settings import setting
 
 ARCHITECTURES = ("paper", "kws")
-FEATURE_OF_ARCH: dict[str, FeatureParams] = {"paper": features.PAPER, "kws": features.LOGMEL}
+FEATURE_OF_ARCH: dict[str, FeatureParams] = {"paper": features.PAPER, "kws": features.LOGMEL_FLOOR}
 PAPER_PARAMETERS = 22657
 """The paper's Table I total (22,577 trainable + 80 BatchNorm moving statistics)."""
 

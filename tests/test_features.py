@@ -88,3 +88,26 @@ def test_check_params_refuses_a_mismatched_model() -> None:
     features.check_params(PAPER, (1, 129, 71, 1), "m.tflite")
     with pytest.raises(ModelError, match="does not match"):
         features.check_params(PAPER, (1, 40, 98, 1), "m.tflite")
+
+
+def test_logmel_floor_is_each_band_above_its_own_quiet_frames(speechlike: np.ndarray) -> None:
+    floor_params = features.LOGMEL_FLOOR
+    plain = features.compute(speechlike, LOGMEL)
+    got = features.compute(speechlike, floor_params)
+    k = round(floor_params.floor_percentile / 100 * (plain.shape[1] - 1))
+    expected = plain - np.maximum(np.sort(plain, axis=1)[:, k : k + 1], floor_params.floor_min)
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+    # Level-free above floor_min: 20 dB louder (noise and tone alike) gives the same feature.
+    louder = features.compute(speechlike.astype(np.float64) * 10, floor_params)
+    np.testing.assert_allclose(louder, got, atol=1e-4)
+    # Digital silence sits at floor_min, not at the log of 1e-10 minus itself.
+    silence = features.compute(np.zeros(16000), floor_params)
+    np.testing.assert_allclose(silence, np.log(1e-10) - floor_params.floor_min, rtol=1e-5)
+
+
+def test_a_sidecar_without_the_floor_keys_means_no_floor() -> None:
+    old = {k: v for k, v in LOGMEL.to_dict().items() if not k.startswith("floor")}
+    assert FeatureParams.from_dict(old) == LOGMEL
+    assert FeatureParams.from_dict(old).floor_percentile == 0.0
+    with pytest.raises(ModelError, match="floor_percentile"):
+        FeatureParams.from_dict({**old, "floor_percentile": 100.0})

@@ -96,7 +96,7 @@ def test_train_export_load_and_agree(toy_folder: Path, tmp_path: Path) -> None:
     sidecar = json.loads(out.with_suffix(".json").read_text())
     assert sidecar == result.sidecar | {"tflite_sha256": sidecar["tflite_sha256"]}
     assert sidecar["format"] == "handd-model/1" and sidecar["labels"] == list(LABELS)
-    assert sidecar["feature"] == features.LOGMEL.to_dict()
+    assert sidecar["feature"] == train.FEATURE_OF_ARCH["kws"].to_dict() == features.LOGMEL_FLOOR.to_dict()
     assert (
         sidecar["input"]["quantization"]["dtype"] == "int8"
         and sidecar["output"]["quantization"]["dtype"] == "int8"
@@ -125,7 +125,7 @@ def test_train_export_load_and_agree(toy_folder: Path, tmp_path: Path) -> None:
     # The same audio through Classifier.classify (features from the waveform) gives the same answer.
     clip = wavfile.one_second(wavfile.read(toy_folder / "two" / "s0_0.wav"))
     direct = classifier.classify(clip)
-    assert direct.scores == classifier.predict(features.compute(clip, features.LOGMEL)).scores
+    assert direct.scores == classifier.predict(features.compute(clip, features.LOGMEL_FLOOR)).scores
 
 
 def test_spec_augment_batch_masks_each_feature_differently() -> None:
