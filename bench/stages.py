@@ -298,7 +298,8 @@ def blas_threads_effect(kinds: Sequence[str], repetitions: int) -> list[dict[str
 def _feature_worker(kind: str, repetitions: int) -> dict[str, float]:
     from handd import features
 
-    params = features.FeatureParams(kind=kind)  # type: ignore[arg-type]
+    # The shipped models' features: the paper's spectrogram, kws's floor-relative logmel.
+    params = features.PAPER if kind == "spectrogram" else features.LOGMEL_FLOOR
     rng = np.random.default_rng(0)
     windows = [rng.normal(0, 3000, params.window_samples) for _ in range(16)]
     timings = []
