@@ -12,7 +12,9 @@ utterances every few seconds, each scaled to a random SNR over the bed; about a 
 - false movements: `gesture` records caused by a voice word that was not said (substitutions, accepted
   unknowns and triggers in noise that moved a finger), per hour of stream;
 - latency from speech end (true end, from the clip's energy envelope) to the `command` record, plus compute;
-- replay speed: stream seconds per wall second.
+- replay speed: stream seconds per wall second;
+- 95 % intervals for the recall (Wilson) and the false movements per hour (exact Poisson): a 10-minute
+  stream holds about 120 commands, and none of its false movements still allows 22 per hour.
 
 For the false-movement count the gestures start armed and `off` does not disarm, so every accepted number word
 would move the hand: the count is the pessimistic one.
@@ -26,7 +28,7 @@ import functools
 import json
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -222,9 +224,31 @@ def score(utterances: Sequence[Utterance], records: Sequence[Record], duration_s
         "triggers_in_noise": noise_triggers,
         "false_movements": false_moves,
         "false_movements_per_hour": round(false_moves / hours, 2) if hours else None,
+        "recall_ci95": _wilson(sum(hits.values()), said_commands),
+        "false_movements_per_hour_ci95": (
+            [round(bound / hours, 2) for bound in _poisson_interval(false_moves)] if hours else None
+        ),
         "latency_p50_ms": round(float(np.percentile(latencies, 50)) * 1000, 1) if latencies else None,
         "latency_p95_ms": round(float(np.percentile(latencies, 95)) * 1000, 1) if latencies else None,
     }
+
+
+def _wilson(successes: int, trials: int, z: float = 1.96) -> list[float] | None:
+    """95 % Wilson score interval of a proportion: how far a recall over few utterances can be trusted."""
+    if trials == 0:
+        return None
+    p = successes / trials
+    centre = (p + z * z / (2 * trials)) / (1 + z * z / trials)
+    half = z * np.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / (1 + z * z / trials)
+    return [round(float(centre - half), 4), round(float(centre + half), 4)]
+
+
+def _poisson_interval(count: int) -> tuple[float, float]:
+    """Exact (Garwood) 95 % interval of a Poisson count: 0 events in 10 minutes still allows 22 per hour."""
+    from scipy.stats import chi2
+
+    low = 0.0 if count == 0 else float(chi2.ppf(0.025, 2 * count)) / 2
+    return low, float(chi2.ppf(0.975, 2 * count + 2)) / 2
 
 
 async def _replay(config: Config, wav: Path) -> tuple[list[Record], float]:
@@ -278,12 +302,13 @@ def markdown(metrics: dict[str, Any]) -> str:
         ("stream", f"{metrics['duration_s'] / 60:.1f} min, {metrics['utterances']} utterances "
                    f"({metrics['other_utterances']} other words), {metrics['speakers']} speakers, "
                    f"SNR {metrics['snr_db'][0]:g}-{metrics['snr_db'][1]:g} dB"),
-        ("command recall", _pct(metrics["recall"])),
+        ("command recall", f"{_pct(metrics['recall'])}{_interval(metrics.get('recall_ci95'), _pct)}"),
         ("substitutions", str(metrics["substitutions"])),
         ("unknown words accepted", f"{metrics['unknown_accepted']} "
                                    f"({_pct(metrics['unknown_accepted_rate'])})"),
         ("triggers in noise", str(metrics["triggers_in_noise"])),
-        ("false movements per hour", str(metrics["false_movements_per_hour"])),
+        ("false movements per hour", f"{metrics['false_movements_per_hour']}"
+                                     f"{_interval(metrics.get('false_movements_per_hour_ci95'), str)}"),
         ("latency from speech end p50 / p95",
          f"{metrics['latency_p50_ms']} / {metrics['latency_p95_ms']} ms"),
         ("replay speed", f"{metrics['replay_speed_x']}x real time"),
@@ -291,6 +316,10 @@ def markdown(metrics: dict[str, Any]) -> str:
     lines = ["| metric | value |", "|---|---|", *(f"| {k} | {v} |" for k, v in rows)]
     per_word = " ".join(f"{w} {_pct(r)}" for w, r in metrics["recall_per_word"].items())
     return "\n".join([*lines, "", f"recall per word: {per_word}"])
+
+
+def _interval(bounds: Sequence[float] | None, show: Callable[[float], str]) -> str:
+    return "" if not bounds else f" (95 % interval {show(bounds[0])} to {show(bounds[1])})"
 
 
 def _pct(value: float | None) -> str:
