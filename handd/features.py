@@ -81,6 +81,8 @@ class FeatureParams:
             raise ModelError(source, f"feature kind {params.kind!r} is not one of spectrogram, logmel")
         if not 0.0 <= params.floor_percentile < 100.0:
             raise ModelError(source, f"feature floor_percentile {params.floor_percentile} is not in [0, 100)")
+        if params.floor_percentile > 0 and params.kind != "logmel":
+            raise ModelError(source, f"feature floor_percentile applies to logmel only, not {params.kind}")
         return params
 
 

@@ -335,9 +335,9 @@ def _paper_layers(x: Any) -> Any:
 
 
 KWS_CHANNELS = 96
-"""Width of every layer. 96 (59,337 parameters) scored 2 points of test balanced accuracy and 14 points of
-stream recall above 64; 128 (99,593) was not tried: a training step takes twice as long as at 96, which would
-put `make model` past 30 minutes here."""
+"""Width of every layer. On plain logmel, 96 (59,337 parameters) scored 2 points of test balanced accuracy
+above 64 (93.5 against 91.3 %) and 14 points of recall on the 10-minute test stream; 128 (99,593) was not
+tried: a training step takes twice as long as at 96, which would put `make model` past 30 minutes here."""
 BN_MOMENTUM = 0.9
 """Faster than Keras's 0.99, so the moving statistics are right after a short run too."""
 KWS_BLOCKS = ((2, 2), (1, 1), (1, 1), (1, 1), (1, 1))

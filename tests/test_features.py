@@ -111,3 +111,5 @@ def test_a_sidecar_without_the_floor_keys_means_no_floor() -> None:
     assert FeatureParams.from_dict(old).floor_percentile == 0.0
     with pytest.raises(ModelError, match="floor_percentile"):
         FeatureParams.from_dict({**old, "floor_percentile": 100.0})
+    with pytest.raises(ModelError, match="logmel only"):
+        FeatureParams.from_dict({**PAPER.to_dict(), "floor_percentile": 20.0})
