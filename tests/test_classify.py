@@ -147,7 +147,7 @@ def test_wrong_labels_are_refused(model_copy: Path) -> None:
 
 def test_feature_shape_mismatch_is_refused(model_copy: Path) -> None:
     sidecar = json.loads(sidecar_path(model_copy).read_text())
-    _edit_sidecar(model_copy, feature={**sidecar["feature"], "kind": "spectrogram"})
+    _edit_sidecar(model_copy, feature={**sidecar["feature"], "kind": "spectrogram", "floor_percentile": 0.0})
     with pytest.raises(ModelError, match="does not match the spectrogram feature"):
         Classifier.load(model_copy)
 
