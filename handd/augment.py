@@ -15,7 +15,7 @@ from fractions import Fraction
 import numpy as np
 import numpy.typing as npt
 
-from handd.features import SAMPLE_RATE, active_power
+from handd.features import SAMPLE_RATE
 from handd.settings import setting
 from handd.wavfile import one_second
 
@@ -28,12 +28,21 @@ def add_noise(x: Samples, noise: Samples, snr_db: float, rng: np.random.Generato
         noise = np.tile(noise, int(np.ceil(x.size / max(1, noise.size))))
     start = int(rng.integers(0, noise.size - x.size + 1))
     piece = noise[start : start + x.size]
-    speech_power = active_power(x)
+    speech_power = _active_power(x)
     noise_power = float(np.mean(piece * piece))
     if speech_power <= 0.0 or noise_power <= 0.0:
         return x.copy()
     scale = np.sqrt(speech_power / (noise_power * 10 ** (snr_db / 10)))
     return np.asarray(x + scale * piece, dtype=np.float64)
+
+
+def _active_power(x: Samples, frame: int = 160) -> float:
+    """Mean power of the loudest half of the frames: SNR of the word, not of the silence around it."""
+    n = x.size // frame
+    if n == 0:
+        return float(np.mean(x * x)) if x.size else 0.0
+    power = (x[: n * frame].reshape(n, frame) ** 2).mean(axis=1)
+    return float(np.mean(np.sort(power)[n // 2 :]))
 
 
 def time_shift(x: Samples, shift_samples: int) -> Samples:
@@ -118,7 +127,7 @@ def reverb(x: Samples, rt60_s: float, rng: np.random.Generator) -> Samples:
     from scipy.signal import fftconvolve
 
     wet = fftconvolve(x, room_impulse(rt60_s, rng))[: x.size]
-    level = np.sqrt(active_power(x) / max(1e-9, active_power(wet)))
+    level = np.sqrt(_active_power(x) / max(1e-9, _active_power(wet)))
     return np.asarray(wet * level, dtype=np.float64)
 
 

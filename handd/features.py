@@ -11,10 +11,6 @@ and `check_params` refuses a sidecar whose parameters differ from what this code
   percentile over the 98 frames (the k-th quietest frame, k = round(p / 100 * 97)), but never minus less than
   ``floor_min`` (about -75 dBFS of white noise), so the network sees each band's level above the window's
   background: a stationary noise or a microphone's colouring looks the same at any level.
-
-With ``level_dbfs`` below 0, the window is first scaled so that the mean power of its loudest half of 10 ms
-frames (the word, not the silence around it) is ``level_dbfs`` dBFS: a quiet talker or a low microphone gain
-gives the same feature as a loud one, also where the background is too quiet for the floor to take it out.
 """
 
 from __future__ import annotations
@@ -62,8 +58,6 @@ class FeatureParams:
     """logmel only: subtract each band's noise floor, this percentile over the window's frames (0 = off)."""
     floor_min: float = -12.0
     """logmel only: the floor subtracted is at least this (log units of the feature)."""
-    level_dbfs: float = 0.0
-    """Below 0: the window is scaled so its loudest half of frames has this mean power, dBFS (0 = off)."""
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -89,16 +83,12 @@ class FeatureParams:
             raise ModelError(source, f"feature floor_percentile {params.floor_percentile} is not in [0, 100)")
         if params.floor_percentile > 0 and params.kind != "logmel":
             raise ModelError(source, f"feature floor_percentile applies to logmel only, not {params.kind}")
-        if not -90.0 <= params.level_dbfs <= 0.0:
-            raise ModelError(source, f"feature level_dbfs {params.level_dbfs} is not in [-90, 0]")
         return params
 
 
 PAPER = FeatureParams(kind="spectrogram")
 LOGMEL = FeatureParams(kind="logmel")
 LOGMEL_FLOOR = FeatureParams(kind="logmel", floor_percentile=20.0)
-"""The shipped model's feature. (``level_dbfs=-26`` on top of it was tried: better on clean clips, worse on
-the noisy validation stream; see docs/MODEL.md.)"""
 
 
 def to_int16_units(audio: npt.NDArray[Any]) -> npt.NDArray[np.float64]:
@@ -134,23 +124,9 @@ def compute(audio: npt.NDArray[Any], params: FeatureParams = PAPER, rate: int = 
     n = params.window_samples
     if x.shape[0] != n:
         x = np.pad(x[:n], (0, max(0, n - x.shape[0])))
-    if params.level_dbfs < 0:
-        power = active_power(x)
-        if power > 0:
-            x = x * np.sqrt(INT16_SCALE**2 * 10 ** (params.level_dbfs / 10) / power)
     if params.kind == "spectrogram":
         return _spectrogram(x, params)
     return _logmel(x, params)
-
-
-def active_power(x: npt.NDArray[np.float64], frame: int = 160) -> float:
-    """Mean power of the loudest half of the ``frame``-sample frames: the level of the word, not of the
-    silence around it (int16 units squared)."""
-    n = x.size // frame
-    if n == 0:
-        return float(np.mean(x * x)) if x.size else 0.0
-    power = (x[: n * frame].reshape(n, frame) ** 2).mean(axis=1)
-    return float(np.mean(np.sort(power)[n // 2 :]))
 
 
 def _spectrogram(x: npt.NDArray[np.float64], params: FeatureParams) -> FloatArray:

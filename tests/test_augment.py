@@ -30,7 +30,7 @@ def test_noise_is_mixed_at_the_requested_snr(snr_db: float) -> None:
     noise = np.random.default_rng(2).standard_normal(3 * RATE) * 100
     mixed = augment.add_noise(speech, noise, snr_db, rng)
     added = mixed - speech
-    measured = 10 * np.log10(augment.active_power(speech) / np.mean(added**2))
+    measured = 10 * np.log10(augment._active_power(speech) / np.mean(added**2))
     assert measured == pytest.approx(snr_db, abs=0.01)
     assert mixed.shape == speech.shape
 
@@ -92,7 +92,7 @@ def test_reverb_keeps_level_and_length_and_adds_a_tail() -> None:
     x[1000:2000] = _tone(700, 1000 / RATE)
     y = augment.reverb(x, 0.5, np.random.default_rng(4))
     assert y.shape == x.shape
-    assert augment.active_power(y) == pytest.approx(augment.active_power(x), rel=0.01)
+    assert augment._active_power(y) == pytest.approx(augment._active_power(x), rel=0.01)
     assert np.abs(y[3000:6000]).max() > 10, "no reverberant tail after the burst"
     assert not np.abs(x[3000:6000]).any()
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 import scipy.signal
@@ -93,7 +91,7 @@ def test_check_params_refuses_a_mismatched_model() -> None:
 
 
 def test_logmel_floor_is_each_band_above_its_own_quiet_frames(speechlike: np.ndarray) -> None:
-    floor_params = replace(features.LOGMEL_FLOOR, level_dbfs=0.0)
+    floor_params = features.LOGMEL_FLOOR
     plain = features.compute(speechlike, LOGMEL)
     got = features.compute(speechlike, floor_params)
     k = round(floor_params.floor_percentile / 100 * (plain.shape[1] - 1))
@@ -115,33 +113,3 @@ def test_a_sidecar_without_the_floor_keys_means_no_floor() -> None:
         FeatureParams.from_dict({**old, "floor_percentile": 100.0})
     with pytest.raises(ModelError, match="logmel only"):
         FeatureParams.from_dict({**PAPER.to_dict(), "floor_percentile": 20.0})
-
-
-def test_level_normalization_makes_a_quiet_word_look_like_a_loud_one(speechlike: np.ndarray) -> None:
-    # A word over digital silence: the floor cannot take the level out (it sits at floor_min), the level can.
-    word = np.concatenate([np.zeros(4000), speechlike[6000:14000].astype(np.float64), np.zeros(4000)])
-    no_level = features.LOGMEL_FLOOR
-    assert no_level.level_dbfs == 0.0, "the shipped feature does not normalize the level"
-    quiet = word * 10 ** (-30 / 20)
-    assert np.abs(features.compute(quiet, no_level) - features.compute(word, no_level)).max() > 1.0
-    levelled = replace(features.LOGMEL_FLOOR, level_dbfs=-26.0)
-    np.testing.assert_allclose(features.compute(quiet, levelled), features.compute(word, levelled), atol=1e-4)
-    # The scaling is what it says: the loudest half of the frames ends at level_dbfs.
-    scale = np.sqrt(features.INT16_SCALE**2 * 10 ** (levelled.level_dbfs / 10) / features.active_power(quiet))
-    expected = features.compute(quiet * scale, no_level)
-    np.testing.assert_allclose(features.compute(quiet, levelled), expected, atol=1e-4)
-    assert 10 * np.log10(features.active_power(quiet * scale) / features.INT16_SCALE**2) == pytest.approx(
-        -26.0
-    )
-    # Digital silence is left alone (no division by zero, the same feature as without the level).
-    np.testing.assert_array_equal(
-        features.compute(np.zeros(16000), levelled), features.compute(np.zeros(16000), no_level)
-    )
-
-
-def test_a_sidecar_without_level_dbfs_means_no_level_normalization() -> None:
-    old = {k: v for k, v in features.LOGMEL_FLOOR.to_dict().items() if k != "level_dbfs"}
-    assert FeatureParams.from_dict(old).level_dbfs == 0.0
-    for bad in (3.0, -120.0):
-        with pytest.raises(ModelError, match="level_dbfs"):
-            FeatureParams.from_dict({**old, "level_dbfs": bad})
