@@ -334,10 +334,12 @@ def _paper_layers(x: Any) -> Any:
     return layers.Dense(len(LABELS), activation="softmax", name="scores")(x)
 
 
-KWS_CHANNELS = 96
-"""Width of every layer. On plain logmel, 96 (59,337 parameters) scored 2 points of test balanced accuracy
-above 64 (93.5 against 91.3 %) and 14 points of recall on the 10-minute test stream; 128 (99,593) was not
-tried: a training step takes twice as long as at 96, which would put `make model` past 30 minutes here."""
+KWS_CHANNELS = 112
+"""Width of every layer (78,185 parameters). On plain logmel, 96 scored 2 points of test balanced accuracy
+above 64 and 14 points of stream recall. On the floor-relative logmel, 112 beat 96 on the validation
+speakers at the daemon's threshold 0.7 (docs/MODEL.md, "What moved the numbers"). 128 (99,593 parameters)
+did as well on validation but takes about 2 minutes an epoch here, which puts `make model` past its 30
+minutes."""
 BN_MOMENTUM = 0.9
 """Faster than Keras's 0.99, so the moving statistics are right after a short run too."""
 KWS_BLOCKS = ((2, 2), (1, 1), (1, 1), (1, 1), (1, 1))

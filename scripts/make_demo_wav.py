@@ -62,6 +62,15 @@ def main() -> int:
         f"split that `{args.model}` classifies right with confidence >= 0.85 on its own. Accuracy on every",
         "clip of the held-out speakers is in docs/MODEL.md (`handd eval clips`).",
         "",
+    ]
+    if args.skip:
+        skipped = ", ".join(f"{word} {n}" for word, n in sorted(args.skip.items()))
+        lines += [
+            "Skipped first choices (`--skip`): their window in the assembled recording scored below the",
+            f"daemon's threshold (word, clips skipped): {skipped}.",
+            "",
+        ]
+    lines += [
         "| t (s) | word | speaker (source:id) | file in ../shared/data/speech |",
         "|---|---|---|---|",
     ]
