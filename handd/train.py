@@ -338,8 +338,8 @@ KWS_CHANNELS = 112
 """Width of every layer (78,185 parameters). On plain logmel, 96 scored 2 points of test balanced accuracy
 above 64 and 14 points of stream recall. On the floor-relative logmel, 112 beat 96 on the validation
 speakers at the daemon's threshold 0.7 (docs/MODEL.md, "What moved the numbers"). 128 (99,593 parameters)
-did as well on validation but takes about 2 minutes an epoch here, which puts `make model` past its 30
-minutes."""
+was better still on the validation stream, but at about 2 minutes an epoch here it took 31 minutes (past
+`make model`'s 30); cut to 12 epochs it was worse on the validation stream than 112."""
 BN_MOMENTUM = 0.9
 """Faster than Keras's 0.99, so the moving statistics are right after a short run too."""
 KWS_BLOCKS = ((2, 2), (1, 1), (1, 1), (1, 1), (1, 1))
