@@ -33,6 +33,8 @@ def main() -> int:
     parser.add_argument("--model", type=Path, default=Path("models/kws.tflite"))
     parser.add_argument("--skip", type=json.loads, default={}, help='{"word": n} skips the first n choices')
     args = parser.parse_args()
+    if not isinstance(args.skip, dict) or not all(isinstance(n, int) for n in args.skip.values()):
+        parser.error(f'--skip must be a JSON object of word -> count, e.g. {{"zero": 1}}, not {args.skip!r}')
     dataset = data.load_folder(args.data)
     pool = [c for c in dataset.select(args.split) if c.source.startswith("sc2")]
     chosen = []
