@@ -63,6 +63,9 @@ def _parser() -> argparse.ArgumentParser:
     clips.add_argument("--model", type=Path, action="append", default=None, help="repeatable")
     clips.add_argument("--split", choices=("all", "val", "test"), default="all", help="which speakers to use")
     clips.add_argument("--out", type=Path, default=Path("runs/eval"))
+    clips.add_argument(
+        "--noisy", action="store_true", help="also score each clip over the background noise at 5-30 dB SNR"
+    )
     clips.set_defaults(func=_eval_clips)
     stream = eval_sub.add_parser("stream", help="build a labelled stream, replay it, score the pipeline")
     stream.add_argument("folder", type=Path)
@@ -139,7 +142,7 @@ def _classify(args: argparse.Namespace) -> int:
 def _eval_clips(args: argparse.Namespace) -> int:
     from handd import evaluate
 
-    return evaluate.main_clips(args.folder, args.model, args.split, args.out)
+    return evaluate.main_clips(args.folder, args.model, args.split, args.out, args.noisy)
 
 
 def _eval_stream(args: argparse.Namespace) -> int:

@@ -149,7 +149,7 @@ class Report:
         text = self.markdown()
         pictures = []
         for r in self.results:
-            name = f"confusion_{r.split}_{_slug(r.variant)}.png"
+            name = f"confusion_{_slug(r.split)}_{_slug(r.variant)}.png"
             plot_confusion(
                 confusion(r.y, decide(r.probs)), f"{self.title}: {r.split}, {r.variant}", folder / name
             )
@@ -229,9 +229,20 @@ def plot_curves(history: dict[str, list[float]], title: str, path: Path) -> None
     plt.close(fig)
 
 
-def main_clips(folder: Path, models: Sequence[Path] | None, split: str, out: Path) -> int:
-    """``handd eval clips``: each model on the chosen split of a labelled folder; markdown on stdout."""
+EVAL_SEED = 0
+"""The split seed of `handd eval` (``load_folder``'s default, `handd train`'s default ``--seed``)."""
+
+
+def main_clips(
+    folder: Path, models: Sequence[Path] | None, split: str, out: Path, noisy: bool = False
+) -> int:
+    """``handd eval clips``: each model on the chosen split of a labelled folder; markdown on stdout.
+
+    With ``noisy``, each clip is scored once more over the folder's background noise at 5-30 dB SNR
+    (`handd.augment.noisy_window`, the same windows as the noisy rows of `handd train`'s report).
+    """
     from handd import data
+    from handd.augment import noisy_window
 
     try:
         dataset = data.load_folder(folder)
@@ -243,20 +254,34 @@ def main_clips(folder: Path, models: Sequence[Path] | None, split: str, out: Pat
     except HanddError as error:
         print(f"handd eval clips: {error}", file=sys.stderr)
         return 2
-    windows, kept, failures = [], [], 0
-    for clip in clips:
+    try:
+        noise = [wavfile.read(path) for path in dataset.noise] if noisy else []
+    except AudioError as error:
+        print(f"handd eval clips: background noise: {error}", file=sys.stderr)
+        return 2
+    if noisy and not noise:
+        print(f"handd eval clips: --noisy needs {folder}/{data.NOISE_FOLDER}/*.wav", file=sys.stderr)
+        return 2
+    windows, noisy_windows, kept, failures = [], [], [], 0
+    for index, clip in enumerate(clips):
         try:
-            windows.append(wavfile.one_second(wavfile.read(clip.path)))
-            kept.append(clip)
+            window = wavfile.one_second(wavfile.read(clip.path))
         except AudioError as error:
             print(f"handd eval clips: skipped {error}", file=sys.stderr)
             failures += 1
+            continue
+        windows.append(window)
+        if noisy:
+            noisy_windows.append(noisy_window(window, noise, EVAL_SEED, index))
+        kept.append(clip)
     y = np.array([LABELS.index(clip.label) for clip in kept], np.int64)
     report = Report(title=f"{folder} ({split} split)")
-    for model in loaded:
-        x = np.stack([features.compute(w, model.params) for w in windows])
-        probs = int8_scores(model, x)
-        variant = f"{model.model_path.name} ({model.input_quant.dtype})"
-        report.add(split, variant, y, probs, [clip.source for clip in kept])
+    sets = [(split, windows)] + ([(f"{split} noisy", noisy_windows)] if noisy else [])
+    for name, chosen in sets:
+        for model in loaded:
+            x = np.stack([features.compute(w, model.params) for w in chosen])
+            probs = int8_scores(model, x)
+            variant = f"{model.model_path.name} ({model.input_quant.dtype})"
+            report.add(name, variant, y, probs, [clip.source for clip in kept])
     print(report.write(out), end="")
     return 1 if failures else 0

@@ -4,10 +4,13 @@
 
 1. `handd.data` loads DATA and splits it by speaker; `handd.synth` adds synthetic speech to train only.
 2. Every training clip becomes ``copies`` augmented 1 s windows (`handd.augment`), every val/test clip its
-   clean 1 s window (as `handd classify` takes it); their features are computed once, in 2 processes, and
-   cached under ``--cache`` keyed by everything that decides them.
+   clean 1 s window (as `handd classify` takes it) and the same window once more over the background noise
+   at 5-30 dB SNR (as the daemon hears a word in a room, and as `handd eval stream` mixes it, for the
+   report); their features are computed once, in 2 processes, and cached under ``--cache`` keyed by
+   everything that decides them.
 3. Adam on class-weighted cross-entropy, SpecAugment masks drawn anew each epoch, early stopping on the
-   validation balanced accuracy (best weights kept), one progress line per epoch.
+   calibrated balanced accuracy of the clean validation windows (best weights kept), one progress line per
+   epoch; the unknown bias is chosen on the same windows.
 4. Full-integer int8 export (int8 input and output) with a representative set of training features; the
    sidecar is written, the model is loaded back through `Classifier.load` and scored float vs int8 on val
    and test; the report (markdown, confusion matrices, training curves) goes beside the model.
@@ -27,13 +30,13 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
 from handd import __version__, data, evaluate, features, synth, wavfile
-from handd.augment import Augmenter, AugmentSettings
+from handd.augment import NOISY_SNR_DB, Augmenter, AugmentSettings, noisy_window
 from handd.classifier import LABELS, SIDECAR_FORMAT, Classifier, sha256_of, sidecar_path
 from handd.data import Clip
 from handd.errors import AudioError, TrainingError
@@ -136,13 +139,18 @@ def run(
         f"{len(val_clips)} val, {len(test_clips)} test ({params.kind})",
         flush=True,
     )
-    train_set = feature_set(
-        train_clips + synthetic, params, cache, settings, augment_cfg, noise, augmented=True
-    )
-    val_set = feature_set(val_clips, params, cache, settings, augment_cfg, noise, augmented=False)
-    test_set = feature_set(test_clips, params, cache, settings, augment_cfg, noise, augmented=False)
+    train_set = feature_set(train_clips + synthetic, params, cache, settings, augment_cfg, noise, "augmented")
+    val_set = feature_set(val_clips, params, cache, settings, augment_cfg, noise, "clean")
+    test_set = feature_set(test_clips, params, cache, settings, augment_cfg, noise, "clean")
+    noisy: dict[str, FeatureSet] = {}
+    if noise:
+        noisy["val"] = feature_set(val_clips, params, cache, settings, augment_cfg, noise, "noisy")
+        noisy["test"] = feature_set(test_clips, params, cache, settings, augment_cfg, noise, "noisy")
     print(f"features ready in {time.monotonic() - started:.0f} s", flush=True)
 
+    # The epoch and the unknown bias are chosen on the clean validation windows. (Choosing them on the clean
+    # and the noisy ones together, with training noise at the stream's 5-30 dB, was measured worse on the
+    # validation stream: docs/MODEL.md.) The noisy windows are reported: what the daemon hears in a room.
     model, history = fit(train_set, val_set, params, settings, started)
     unknown_bias = calibrate_unknown(model, val_set, settings.unknown_accepted_target)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -176,6 +184,12 @@ def run(
             "synthetic": data.summary(synthetic) if synthetic else {"clips": 0},
             "augmented_copies_per_training_clip": settings.copies,
             "validation_and_test": "real speech only, speakers disjoint from training",
+            "noisy_validation_and_test": (
+                "each val/test clip once more over the background noise at "
+                f"{NOISY_SNR_DB[0]:g}-{NOISY_SNR_DB[1]:g} dB SNR"
+                if noise
+                else "none (the folder has no background noise)"
+            ),
         },
     }
     sidecar.update(_quantization_entries(out))
@@ -183,7 +197,8 @@ def run(
     classifier = Classifier.load(out)
     metrics: dict[str, Any] = {"float": {}, "int8": {}}
     report = evaluate.Report(title=f"{settings.arch} ({out.name})")
-    for name, split_set in (("val", val_set), ("test", test_set)):
+    splits = [("val", val_set), ("test", test_set)] + [(f"{k} noisy", v) for k, v in noisy.items()]
+    for name, split_set in splits:
         if not len(split_set.y):
             continue
         float_probs = model.predict(split_set.x[..., None], batch_size=256, verbose=0)
@@ -212,17 +227,24 @@ def feature_set(
     settings: TrainSettings,
     augment_cfg: AugmentSettings,
     noise: list[npt.NDArray[np.float64]],
-    augmented: bool,
+    mode: WindowMode,
 ) -> FeatureSet:
-    """Features of ``clips`` (augmented copies for training, clean windows otherwise), cached on disk."""
-    copies = settings.copies if augmented else 1
-    key = _cache_key(clips, params, augment_cfg if augmented else None, copies, settings.seed)
+    """Features of ``clips``, cached on disk: ``augmented`` copies (training), the ``clean`` 1 s window, or
+    that window ``noisy`` (`handd.augment.noisy_window`: one fixed draw per clip, so every run is scored on
+    the same noisy windows)."""
+    copies = settings.copies if mode == "augmented" else 1
+    decided_by: dict[str, Any] | None = None
+    if mode == "augmented":
+        decided_by = asdict(augment_cfg)
+    elif mode == "noisy":
+        decided_by = {"noisy_snr_db": list(NOISY_SNR_DB)}
+    key = _cache_key(clips, params, decided_by, copies, settings.seed)
     path = cache / "features" / f"{key}.npz"
     sources = [clip.source for clip in clips for _ in range(copies)]
     if path.is_file():
         stored = np.load(path)
         return FeatureSet(stored["x"].astype(np.float32), stored["y"], sources)
-    jobs = [(i, clip.path, augmented, copies) for i, clip in enumerate(clips)]
+    jobs = [(i, clip.path, mode, copies) for i, clip in enumerate(clips)]
     global _WORKER
     _WORKER = (params, Augmenter(augment_cfg, noise), settings.seed)
     rows, cols = params.shape
@@ -244,11 +266,12 @@ def feature_set(
     return FeatureSet(x.astype(np.float32), y, sources)
 
 
+WindowMode = Literal["augmented", "clean", "noisy"]
 _WORKER: tuple[FeatureParams, Augmenter, int] | None = None
 
 
-def _features_of(job: tuple[int, Path, bool, int]) -> npt.NDArray[np.float16]:
-    index, path, augmented, copies = job
+def _features_of(job: tuple[int, Path, WindowMode, int]) -> npt.NDArray[np.float16]:
+    index, path, mode, copies = job
     assert _WORKER is not None
     params, augmenter, seed = _WORKER
     try:
@@ -258,18 +281,23 @@ def _features_of(job: tuple[int, Path, bool, int]) -> npt.NDArray[np.float16]:
     out = np.zeros((copies, *params.shape), np.float16)
     rng = np.random.default_rng([seed, index])
     for copy in range(copies):
-        window = augmenter(samples, rng) if augmented else wavfile.one_second(samples)
+        if mode == "augmented":
+            window = augmenter(samples, rng)
+        elif mode == "noisy":
+            window = noisy_window(wavfile.one_second(samples), augmenter.noise, seed, index)
+        else:
+            window = wavfile.one_second(samples)
         out[copy] = features.compute(window, params)
     return out
 
 
 def _cache_key(
-    clips: Sequence[Clip], params: FeatureParams, augment_cfg: AugmentSettings | None, copies: int, seed: int
+    clips: Sequence[Clip], params: FeatureParams, decided_by: dict[str, Any] | None, copies: int, seed: int
 ) -> str:
     digest = hashlib.sha1()
     digest.update(
         json.dumps(
-            [params.to_dict(), asdict(augment_cfg) if augment_cfg else None, copies, seed, "v2"],
+            [params.to_dict(), decided_by, copies, seed, "v2"],
             sort_keys=True,
         ).encode()
     )

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from handd import evaluate
+from handd import evaluate, wavfile
 from handd.classifier import DEFAULT_MODEL, LABELS
 
 FIXTURES = Path(__file__).parent / "data"
@@ -88,6 +88,30 @@ def test_eval_clips_on_a_labelled_folder(tmp_path: Path, capsys: pytest.CaptureF
     assert "kws.tflite (int8)" in text and "balanced acc" in text
     assert (out / "summary.md").is_file()
     assert any(out.glob("confusion_all_*.png"))
+
+
+@needs_model
+def test_eval_clips_noisy_adds_rows_over_the_background(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = tmp_path / "clips"
+    for wav in FIXTURES.glob("*.wav"):
+        label = wav.name.split("_")[0]
+        if label in LABELS:
+            (folder / label).mkdir(parents=True, exist_ok=True)
+            shutil.copy(wav, folder / label / wav.name)
+    # Without background recordings there is nothing to mix: a clear refusal, not clean rows called noisy.
+    assert evaluate.main_clips(folder, [DEFAULT_MODEL], "all", tmp_path / "a", noisy=True) == 2
+    assert "_background_noise_" in capsys.readouterr().err
+    (folder / "_background_noise_").mkdir()
+    rng = np.random.default_rng(0)
+    wavfile.write(folder / "_background_noise_" / "hiss.wav", rng.standard_normal(5 * 16000) * 2000)
+    assert evaluate.main_clips(folder, [DEFAULT_MODEL], "all", tmp_path / "b", noisy=True) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if "| kws.tflite (int8) |" in line]
+    clean = next(r for r in rows if r.startswith("| all | kws.tflite (int8) | "))
+    noisy = next(r for r in rows if r.startswith("| all noisy | kws.tflite (int8) | "))
+    assert clean.split("|")[3] == noisy.split("|")[3], "the same clips, scored twice"
+    assert (tmp_path / "b" / "confusion_all_noisy_kws_tflite__int8.png").is_file()
 
 
 def test_eval_clips_refuses_a_folder_without_clips(

@@ -14,7 +14,7 @@ import pytest
 
 pytest.importorskip("tensorflow")
 
-from handd import evaluate, features, train, wavfile
+from handd import augment, evaluate, features, train, wavfile
 from handd.classifier import LABELS, Classifier
 
 RATE = 16000
@@ -105,8 +105,9 @@ def test_train_export_load_and_agree(toy_folder: Path, tmp_path: Path) -> None:
     assert sidecar["architecture"] == "kws" and sidecar["parameters"] > sidecar["trainable_parameters"] > 0
     split = sidecar["training_data"]["split"]
     assert (split["train"]["speakers"], split["val"]["speakers"], split["test"]["speakers"]) == (3, 1, 1)
+    assert "background noise at 5-30 dB SNR" in sidecar["training_data"]["noisy_validation_and_test"]
     for variant in ("float", "int8"):
-        for name in ("val", "test"):
+        for name in ("val", "test", "val noisy", "test noisy"):
             assert 0.0 <= sidecar["metrics"][variant][name]["balanced_accuracy"] <= 1.0
             assert set(sidecar["metrics"][variant][name]["at_threshold"]) == {"0.5", "0.7"}
     report = out.parent / "toy-report"
@@ -135,3 +136,25 @@ def test_spec_augment_batch_masks_each_feature_differently() -> None:
     changed = masked != x
     assert changed.any(axis=(1, 2)).sum() >= 3
     assert not all(np.array_equal(changed[0], changed[i]) for i in range(1, 4))
+
+
+def test_noisy_windows_are_fixed_draws_over_the_background(toy_folder: Path, tmp_path: Path) -> None:
+    from handd import data
+    from handd.augment import AugmentSettings
+
+    dataset = data.load_folder(toy_folder)
+    clips = dataset.select("val")
+    noise = [wavfile.read(path) for path in dataset.noise]
+    params = train.FEATURE_OF_ARCH["kws"]
+
+    def features_of(mode: train.WindowMode, cache: str) -> train.FeatureSet:
+        settings = train.quick_settings(processes=1)
+        return train.feature_set(clips, params, tmp_path / cache, settings, AugmentSettings(), noise, mode)
+
+    clean, noisy = features_of("clean", "a"), features_of("noisy", "a")
+    assert noisy.x.shape == clean.x.shape and list(noisy.y) == list(clean.y)
+    assert np.abs(noisy.x - clean.x).mean() > 0.1, "the noise must show in the features"
+    assert np.array_equal(features_of("noisy", "b").x, noisy.x), "one fixed draw per clip, cached or not"
+    # The same windows as `handd eval clips --noisy` scores (augment.noisy_window, seed 0, clip index).
+    window = augment.noisy_window(wavfile.one_second(wavfile.read(clips[1].path)), noise, 0, 1)
+    assert np.allclose(features.compute(window, params), noisy.x[1], rtol=2e-3, atol=0.02)
