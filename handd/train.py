@@ -64,12 +64,6 @@ class TrainSettings:
     max_minutes: float = setting(30.0, "stop training after this many minutes (wall clock)", min=0)
     processes: int = setting(2, "feature workers", min=1)
     spec_augment: bool = setting(True, "mask frequency bands and time steps each epoch")
-    freq_warp: float = setting(
-        0.0,
-        "largest relative stretch of the mel axis drawn per feature each epoch (VTLP: another vocal tract)",
-        min=0,
-        max=0.3,
-    )
     representative: int = setting(500, "training features used to calibrate int8", min=1)
     unknown_accepted_target: float = setting(
         0.04,
@@ -313,24 +307,6 @@ def _cache_key(
     return digest.hexdigest()[:20]
 
 
-def warp_frequency_batch(
-    x: npt.NDArray[np.float32], rng: np.random.Generator, max_warp: float
-) -> npt.NDArray[np.float32]:
-    """Each feature's frequency axis (rows) stretched by its own factor in [1 - max_warp, 1 + max_warp]
-    around the lowest band, linearly interpolated, the top band repeated where the stretch runs out:
-    a longer or shorter vocal tract (VTLP, Jaitly & Hinton 2013), drawn anew each epoch."""
-    n, rows, _ = x.shape
-    factors = rng.uniform(1.0 - max_warp, 1.0 + max_warp, (n, 1))
-    source = np.clip(np.arange(rows)[None, :] / factors, 0.0, rows - 1.0)
-    low = np.floor(source).astype(np.int64)
-    high = np.minimum(low + 1, rows - 1)
-    weight = (source - low).astype(np.float32)[:, :, None]
-    picked_low = np.take_along_axis(x, low[:, :, None], axis=1)
-    picked_high = np.take_along_axis(x, high[:, :, None], axis=1)
-    warped: npt.NDArray[np.float32] = (picked_low * (1.0 - weight) + picked_high * weight).astype(np.float32)
-    return warped
-
-
 def spec_augment_batch(
     x: npt.NDArray[np.float32], rng: np.random.Generator, max_freq: int, max_time: int, masks: int = 2
 ) -> npt.NDArray[np.float32]:
@@ -509,8 +485,6 @@ def fit(
     for epoch in range(1, settings.epochs + 1):
         t0 = time.monotonic()
         x = train_set.x
-        if settings.freq_warp > 0:
-            x = warp_frequency_batch(x, rng, settings.freq_warp)
         if settings.spec_augment:
             x = spec_augment_batch(x, rng, max_freq=max(1, rows // 8), max_time=max(1, cols // 8))
         result = model.fit(

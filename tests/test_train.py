@@ -138,19 +138,6 @@ def test_spec_augment_batch_masks_each_feature_differently() -> None:
     assert not all(np.array_equal(changed[0], changed[i]) for i in range(1, 4))
 
 
-def test_frequency_warp_stretches_each_feature_along_the_mel_axis() -> None:
-    rows = np.arange(40, dtype=np.float32)[None, :, None]
-    x = np.repeat(np.repeat(rows, 98, axis=2), 64, axis=0)  # each band's value is its index
-    warped = train.warp_frequency_batch(x, np.random.default_rng(0), max_warp=0.1)
-    assert warped.shape == x.shape and np.array_equal(warped[:, 0], x[:, 0]), "the lowest band stays"
-    factors = 20.0 / np.maximum(warped[:, 20, 0], 1e-6)  # band 20 now reads band 20 / factor
-    assert factors.min() >= 0.9 - 1e-3 and factors.max() <= 1.1 + 1e-3
-    assert factors.max() - factors.min() > 0.1, "a factor per feature"
-    assert np.allclose(warped[:, :, 0], warped[:, :, 97]), "time is untouched"
-    assert (warped <= 39).all() and (np.diff(warped[:, :, 0], axis=1) >= 0).all()
-    assert np.array_equal(train.warp_frequency_batch(x, np.random.default_rng(0), 0.0), x)
-
-
 def test_noisy_windows_are_fixed_draws_over_the_background(toy_folder: Path, tmp_path: Path) -> None:
     from handd import data
     from handd.augment import AugmentSettings
