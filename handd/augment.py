@@ -42,17 +42,16 @@ NOISY_SEED_STREAM = 1
 """Seeds a clip's noisy window apart from its augmented training copies."""
 
 
-def noisy_window(window: Samples, noise: list[Samples], seed: int, index: int,
-                 snr_db: tuple[float, float] = NOISY_SNR_DB) -> Samples:  # fmt: skip
-    """Clip ``index``'s window over a random stretch of one of ``noise`` at a random SNR in ``snr_db``: a word
-    as the daemon hears it in a room. One fixed draw per (seed, index), so `handd train`'s report and
-    `handd eval clips --noisy` score the same noisy windows."""
+def noisy_window(window: Samples, noise: list[Samples], seed: int, index: int) -> Samples:
+    """Clip ``index``'s window over a random stretch of one of ``noise`` at a random SNR in `NOISY_SNR_DB`:
+    a word as the daemon hears it in a room. One fixed draw per (seed, index), so `handd train`'s report
+    and `handd eval clips --noisy` score the same noisy windows."""
     usable = [n for n in noise if n.size > 0]
     if not usable:
         return window.copy()
     rng = np.random.default_rng([seed, index, NOISY_SEED_STREAM])
     recording = usable[int(rng.integers(len(usable)))]
-    return add_noise(window, recording, float(rng.uniform(*snr_db)), rng)
+    return add_noise(window, recording, float(rng.uniform(*NOISY_SNR_DB)), rng)
 
 
 def _active_power(x: Samples, frame: int = 160) -> float:

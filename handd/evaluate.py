@@ -256,11 +256,14 @@ def main_clips(
         return 2
     try:
         noise = [wavfile.read(path) for path in dataset.noise] if noisy else []
+        noise = [recording for recording in noise if recording.size > 0]
     except AudioError as error:
         print(f"handd eval clips: background noise: {error}", file=sys.stderr)
         return 2
     if noisy and not noise:
-        print(f"handd eval clips: --noisy needs {folder}/{data.NOISE_FOLDER}/*.wav", file=sys.stderr)
+        print(
+            f"handd eval clips: --noisy needs non-empty {folder}/{data.NOISE_FOLDER}/*.wav", file=sys.stderr
+        )
         return 2
     windows, noisy_windows, kept, failures = [], [], [], 0
     for index, clip in enumerate(clips):
