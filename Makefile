@@ -26,6 +26,7 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check handd tests bench scripts
 	$(BIN)/ruff check handd tests bench scripts
 	$(BIN)/mypy handd
+	$(BIN)/lint-imports
 
 check: lint test
 

@@ -2,7 +2,7 @@
 
 Each model (int8, and float where exported) classifies each clip's loudest second, as `handd classify` does.
 Two decision rules: the top label (``classify``), and what the daemon's decision stage accepts
-(`handd.decision.Decider` with the default settings: a command below its threshold is ``unknown``).
+(`handd.listen.decision.Decider` with the default settings: a command below its threshold is ``unknown``).
 """
 
 from __future__ import annotations
@@ -27,10 +27,10 @@ def run(
     log: Any = print,
 ) -> dict[str, Any]:
     """Score every model variant on ``clips``; writes ``accuracy.json`` under ``out`` and returns it."""
-    from handd import wavfile
-    from handd.classifier import Classifier
     from handd.config import Config
-    from handd.decision import Decider
+    from handd.listen import wavfile
+    from handd.listen.classifier import Classifier
+    from handd.listen.decision import Decider
 
     found, notes = variants(models, export_floats=export_floats)
     windows = [wavfile.one_second(wavfile.read(clip.path)) for clip in clips]

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from handd.classifier import LABELS as LABELS
+from handd.listen.classifier import LABELS as LABELS
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "bench" / "results"
@@ -125,7 +125,7 @@ class BenchClip:
 
 def load_clips(root: Path, split: str) -> tuple[list[BenchClip], dict[str, Any]]:
     """The clips of ``split`` (``all``, ``train``, ``val``, ``test``) under ``root``, and their summary."""
-    from handd import data
+    from handd.learn import data
 
     dataset = data.load_folder(root)
     chosen = dataset.select(split)  # type: ignore[arg-type]
@@ -168,7 +168,7 @@ def stratified(clips: Sequence[BenchClip], per_class: int, seed: int = 0) -> lis
 
 def score(truth: Sequence[str], predicted: Sequence[str]) -> dict[str, Any]:
     """Per-class recall, balanced accuracy, accuracy, unknown accepted and the confusion matrix."""
-    from handd.evaluate import confusion, scores_of
+    from handd.learn.evaluate import confusion, scores_of
 
     y = np.array([LABELS.index(t) for t in truth], np.int64)
     p = np.array([LABELS.index(t) for t in predicted], np.int64)

@@ -151,7 +151,7 @@ def stream_eval(
 
 def build_recording(clips: Sequence[BenchClip], seconds: float, out: Path, seed: int = 0) -> Path:
     """A plain recording (clips 2-4 s apart over faint noise) when `handd eval stream` cannot make one."""
-    from handd import wavfile
+    from handd.listen import wavfile
 
     rng = np.random.default_rng(seed)
     pieces, total = [], 0

@@ -4,7 +4,7 @@ Systems (each mapped to handd's nine labels; anything that is not exactly one co
 
 - ``handd-kws``, ``handd-paper``: the int8 TFLite models (``models/kws.tflite``, ``models/paper.tflite``) on
   the clip's loudest second, as `handd classify` does it. Two rows each: the top label (``classify``) and what
-  the daemon's decision stage (`handd.decision.Decider`, default settings) accepts.
+  the daemon's decision stage (`handd.listen.decision.Decider`, default settings) accepts.
 - ``pocketsphinx-kws``: CMU PocketSphinx 5 with its bundled en-us model in keyword-spotting mode, a keyphrase
   list of the eight words with one detection threshold (chosen on the validation speakers unless ``--quick``).
 - ``pocketsphinx-jsgf``: PocketSphinx with a JSGF grammar of the eight words; the garbage alternative is the
@@ -95,9 +95,9 @@ class HanddRecognizer:
         self._now = 0.0
 
     def load(self) -> None:
-        from handd.classifier import Classifier
         from handd.config import Config
-        from handd.decision import Decider
+        from handd.listen.classifier import Classifier
+        from handd.listen.decision import Decider
 
         config = Config()
         xnnpack = config.model.xnnpack if self.xnnpack is None else self.xnnpack
@@ -105,7 +105,7 @@ class HanddRecognizer:
         self.decider = Decider(config.decision)
 
     def recognize(self, samples: Samples) -> Output:
-        from handd import wavfile
+        from handd.listen import wavfile
 
         prediction = self.classifier.classify(wavfile.one_second(samples))
         self._now += 100.0  # one clip per 100 s of audio time: the refractory time never applies
@@ -240,7 +240,7 @@ def available(system: str, models: Path = common.MODELS) -> str | None:
 def worker(system: str, clips_file: Path, out_file: Path, options: dict[str, Any]) -> None:
     import psutil
 
-    from handd import wavfile
+    from handd.listen import wavfile
 
     clips = [BenchClip(**c) for c in json.loads(clips_file.read_text())]
     process = psutil.Process()

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from bench import accuracy, common, daemon_bench, peers, stages
-from handd.evaluate import draw_confusion
+from handd.learn.evaluate import draw_confusion
 
 PARTS = ("stages", "accuracy", "peers", "daemon")
 

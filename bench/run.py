@@ -4,9 +4,9 @@ Parts, in order (``--only`` picks some): ``stages`` (per-stage cost per 1 s wind
 models on every clip of the split), ``peers`` (handd, PocketSphinx and Whisper on a stratified sample of the
 same clips), ``daemon`` (`handd eval stream` and `handd replay` on its 10-minute stream). Then the report.
 
-Data: by default the speaker-disjoint test speakers of ``../shared/data/speech`` (`handd.data`'s split; the
-PocketSphinx thresholds are chosen on its validation speakers); ``--data DIR`` takes any folder in Speech
-Commands layout, all of its clips unless ``--split`` says otherwise. ``--quick`` is a smoke run: few
+Data: by default the speaker-disjoint test speakers of ``../shared/data/speech`` (`handd.learn.data`'s
+split; the PocketSphinx thresholds are chosen on its validation speakers); ``--data DIR`` takes any folder in
+Speech Commands layout, all of its clips unless ``--split`` says otherwise. ``--quick`` is a smoke run: few
 repetitions, one clip per class for the peers, no calibration, a 30 s stream.
 """
 

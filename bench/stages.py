@@ -2,10 +2,10 @@
 
 Stages, timed with ``time.perf_counter`` around each call, for every window:
 
-- ``resample``: 1 s of 48 kHz audio to 16 kHz (`handd.features.resample`, a 48 kHz device's cost);
-- ``feature``: `handd.features.compute` with the model's feature parameters;
-- ``quantize``, ``invoke``, ``dequantize``: `handd.classifier.Classifier.scores` and its ``timings``;
-- ``decision``: `handd.decision.Decider.step` on the scores;
+- ``resample``: 1 s of 48 kHz audio to 16 kHz (`handd.listen.features.resample`, a 48 kHz device's cost);
+- ``feature``: `handd.listen.features.compute` with the model's feature parameters;
+- ``quantize``, ``invoke``, ``dequantize``: `handd.listen.classifier.Classifier.scores` and its ``timings``;
+- ``decision``: `handd.listen.decision.Decider.step` on the scores;
 - ``feature+inference``: feature through dequantize (the model's <= 1 ms budget at 16 kHz input);
 - ``chain``: resample through decision, one timer around all of it.
 
@@ -95,7 +95,7 @@ FLOAT_CACHE = common.REPO / "cache" / "bench-float"
 
 def float_from_keras(int8_path: Path, cache: Path = FLOAT_CACHE) -> tuple[Path | None, str]:
     """A float32 TFLite (and sidecar) of the Keras model behind ``int8_path``; (None, why) if impossible."""
-    from handd.classifier import sha256_of, sidecar_path
+    from handd.listen.classifier import sha256_of, sidecar_path
 
     try:
         sidecar = json.loads(sidecar_path(int8_path).read_text())
@@ -154,7 +154,7 @@ def _float_export_worker(keras_path: Path, out: Path) -> None:
 
 def windows_from(clips: Sequence[BenchClip], count: int, seed: int = 0) -> list[npt.NDArray[np.float64]]:
     """``count`` 1 s windows (16 kHz, int16 units) of real speech, or seeded noise bursts without clips."""
-    from handd import wavfile
+    from handd.listen import wavfile
 
     rng = np.random.default_rng(seed)
     if not clips:
@@ -164,7 +164,7 @@ def windows_from(clips: Sequence[BenchClip], count: int, seed: int = 0) -> list[
 
 
 def _load(variant: Variant, threads: int, xnnpack: bool) -> Any:
-    from handd.classifier import Classifier
+    from handd.listen.classifier import Classifier
 
     return Classifier.load(variant.path, threads=threads, xnnpack=xnnpack)
 
@@ -180,9 +180,9 @@ def run(
     log: Any = print,
 ) -> dict[str, Any]:
     """Measure every configuration; writes ``stages.json`` under ``out`` and returns it."""
-    from handd import features
     from handd.config import Config
-    from handd.decision import Decider
+    from handd.listen import features
+    from handd.listen.decision import Decider
 
     found, notes = variants(models, export_floats=export_floats)
     windows16 = windows_from(clips, min(64, max(1, repetitions)))
@@ -296,7 +296,7 @@ def blas_threads_effect(kinds: Sequence[str], repetitions: int) -> list[dict[str
 
 
 def _feature_worker(kind: str, repetitions: int) -> dict[str, float]:
-    from handd import features
+    from handd.listen import features
 
     # The shipped models' features: the paper's spectrogram, kws's floor-relative logmel.
     params = features.PAPER if kind == "spectrogram" else features.LOGMEL_FLOOR

@@ -111,9 +111,9 @@ def _replay(args: argparse.Namespace) -> int:
 
 
 def _classify(args: argparse.Namespace) -> int:
-    from handd import wavfile
-    from handd.classifier import DEFAULT_MODEL, Classifier
     from handd.errors import AudioError, ModelError
+    from handd.listen import wavfile
+    from handd.listen.classifier import DEFAULT_MODEL, Classifier
 
     try:
         model = Classifier.load(args.model or DEFAULT_MODEL)
@@ -140,20 +140,20 @@ def _classify(args: argparse.Namespace) -> int:
 
 
 def _eval_clips(args: argparse.Namespace) -> int:
-    from handd import evaluate
+    from handd.learn import evaluate
 
     return evaluate.main_clips(args.folder, args.model, args.split, args.out, args.noisy)
 
 
 def _eval_stream(args: argparse.Namespace) -> int:
-    from handd import stream_eval
+    from handd.learn import stream_eval
 
     return stream_eval.main(args.folder, args.config, args.minutes, args.split, args.seed, args.out)
 
 
 def _train(args: argparse.Namespace) -> int:
     try:
-        from handd import train
+        from handd.learn import train
     except ImportError as error:
         print(f"handd train: needs the train extra (pip install 'handd[train]'): {error}", file=sys.stderr)
         return 2

@@ -13,16 +13,16 @@ from typing import Literal
 
 import yaml
 
-from handd.actuator import ActuatorSettings
-from handd.capture import CaptureSettings
-from handd.classifier import DEFAULT_MODEL
-from handd.control import ControlSettings
-from handd.controller import ControllerSettings
-from handd.decision import DecisionSettings
 from handd.errors import ConfigError
-from handd.gestures import GestureSettings
+from handd.hand.actuator import ActuatorSettings
+from handd.hand.controller import ControllerSettings
+from handd.hand.gestures import GestureSettings
+from handd.listen.capture import CaptureSettings
+from handd.listen.classifier import DEFAULT_MODEL
+from handd.listen.decision import DecisionSettings
+from handd.listen.trigger import TriggerSettings
+from handd.ops.control import ControlSettings
 from handd.settings import build, setting
-from handd.trigger import TriggerSettings
 
 DEFAULT_CONFIG = Path("/etc/handd/handd.yaml")
 

@@ -19,20 +19,20 @@ from pathlib import Path
 from typing import Any
 
 from handd import logs
-from handd.actuator import Actuator
-from handd.capture import AudioSource, PyAudioSource, WavSource
-from handd.classifier import Classifier
 from handd.config import DEFAULT_CONFIG, Config, load_config
-from handd.control import ControlServer
-from handd.controller import Controller
-from handd.decision import Accepted, Decider
 from handd.errors import ConfigError, HanddError, ModelError
-from handd.features import SAMPLE_RATE
-from handd.gestures import GestureMachine
-from handd.hand import Hand
-from handd.ltc2605 import FakeLTC2605, I2CBus, SMBusI2C
-from handd.notify import Notifier
-from handd.trigger import Trigger, Window
+from handd.hand.actuator import Actuator
+from handd.hand.controller import Controller
+from handd.hand.facade import Hand
+from handd.hand.gestures import GestureMachine
+from handd.hand.ltc2605 import FakeLTC2605, I2CBus, SMBusI2C
+from handd.listen.capture import AudioSource, PyAudioSource, WavSource
+from handd.listen.classifier import Classifier
+from handd.listen.decision import Accepted, Decider
+from handd.listen.features import SAMPLE_RATE
+from handd.listen.trigger import Trigger, Window
+from handd.ops.control import ControlServer
+from handd.ops.notify import Notifier
 
 RELAX_DEADLINE_S = 1.0
 EXIT_OK, EXIT_ERROR, EXIT_CONFIG = 0, 1, 2
@@ -300,7 +300,7 @@ def main_relax(config_path: Path | None) -> int:
     Closes the gap when the daemon was killed without its own shutdown (SIGKILL by the watchdog, the OOM
     killer): the board would otherwise hold its last codes until the next start relaxes it.
     """
-    from handd.ltc2605 import ALL, WRITE_UPDATE, frame
+    from handd.hand.ltc2605 import ALL, WRITE_UPDATE, frame
 
     logs.configure()
     emit = logs.Emitter()

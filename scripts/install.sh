@@ -113,7 +113,7 @@ install_venv() {
         die "pip could not install handd into $root"
     fi
     [ -n "$stage" ] && rm -rf "$stage"
-    "$root/bin/python" -c 'import handd.cli, handd.ctl' || die "the installed package does not import"
+    "$root/bin/python" -c 'import handd.cli, handd.ops.ctl' || die "the installed package does not import"
 
     if [ -n "$destdir" ]; then
         # A venv records its own path in its scripts: make them name $prefix, where they will run.

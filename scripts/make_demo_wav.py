@@ -13,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from handd import data, wavfile
-from handd.classifier import Classifier
-from handd.stream_eval import compose
+from handd.learn import data
+from handd.learn.stream_eval import compose
+from handd.listen import wavfile
+from handd.listen.classifier import Classifier
 
 SCRIPT = ("three", "on", "three", "five", "dog", "two", "zero", "off", "four", "on", "one", "off")
 

@@ -16,8 +16,9 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from handd.control import Broadcast, ControlServer, ControlSettings, Subscription
 from handd.errors import ControlError
+from handd.ops.control import ControlServer, ControlSettings
+from handd.pubsub import Broadcast, Subscription
 
 POSES = {
     "zero": [1.0, 1.0, 1.0, 1.0, 1.0],

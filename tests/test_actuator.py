@@ -11,9 +11,9 @@ from typing import Any, TypeVar
 
 import pytest
 
-from handd.actuator import Actuator, ActuatorSettings
 from handd.errors import I2CError
-from handd.ltc2605 import FakeLTC2605, decode
+from handd.hand.actuator import Actuator, ActuatorSettings
+from handd.hand.ltc2605 import FakeLTC2605, decode
 
 FAST = ActuatorSettings(
     retry_backoff_s=0.001, retry_backoff_max_s=0.004, idle_wake_s=0.01, fault_after_failures=4

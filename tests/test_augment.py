@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from handd import augment
-from handd.augment import Augmenter, AugmentSettings
+from handd.learn import augment
+from handd.learn.augment import Augmenter, AugmentSettings
 
 RATE = 16000
 

@@ -12,7 +12,7 @@ import pytest
 
 from bench import common, peers, report, stages
 from bench import run as bench_run
-from handd.classifier import LABELS
+from handd.listen.classifier import LABELS
 
 DATA = Path(__file__).parent / "data"
 MODELS = common.MODELS

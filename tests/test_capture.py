@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 from scipy.signal import resample_poly
 
-from handd import wavfile
-from handd.capture import (
+from handd.errors import AudioError, CaptureError, ConfigError
+from handd.listen import wavfile
+from handd.listen.capture import (
     AudioSource,
     CaptureSettings,
     PyAudioSource,
@@ -27,7 +28,6 @@ from handd.capture import (
     find_device,
     mix_to_mono,
 )
-from handd.errors import AudioError, CaptureError, ConfigError
 from handd.settings import build
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 from scipy.io import wavfile as scipy_wavfile
 
-from handd import wavfile
-from handd.classifier import DEFAULT_MODEL, LABELS, Classifier, sidecar_path
 from handd.errors import ModelError
+from handd.listen import wavfile
+from handd.listen.classifier import DEFAULT_MODEL, LABELS, Classifier, sidecar_path
 
 FIXTURES = Path(__file__).parent / "data"
 HANDD = Path(sys.executable).parent / "handd"
@@ -67,7 +67,7 @@ def test_a_bad_file_is_named_the_others_are_classified_and_the_exit_is_non_zero(
 def test_stereo_8_khz_short_and_long_clips(tmp_path: Path) -> None:
     word = wavfile.read(FIXTURES / "on_sc2test_0.wav")
     stereo = tmp_path / "stereo_44k.wav"
-    from handd.features import resample
+    from handd.listen.features import resample
 
     at_44k = resample(word, 16000, 44100)
     scipy_wavfile.write(stereo, 44100, np.stack([at_44k, at_44k * 0.5], axis=1).astype(np.int16))
@@ -154,7 +154,7 @@ def test_feature_shape_mismatch_is_refused(model_copy: Path) -> None:
 
 def test_corrupt_tflite_is_refused(model_copy: Path) -> None:
     model_copy.write_bytes(b"TFL3" + bytes(range(256)) * 4)
-    from handd.classifier import sha256_of
+    from handd.listen.classifier import sha256_of
 
     _edit_sidecar(model_copy, tflite_sha256=sha256_of(model_copy))
     with pytest.raises(ModelError, match="not a usable TFLite model"):

@@ -25,18 +25,18 @@ from control_helpers import FINGERS, POSES, Client, FakeHand, ServerThread, wait
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from handd.control import (
+from handd.errors import ConfigError, ControlError
+from handd.ops.control import (
     ERROR_CODES,
     HAND_OPS,
     OPS,
-    Broadcast,
     ControlSettings,
     Peer,
     Request,
     parse_request,
     peer_allowed,
 )
-from handd.errors import ConfigError, ControlError
+from handd.pubsub import Broadcast
 from handd.settings import build
 
 

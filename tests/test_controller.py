@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from handd.controller import ChannelSettings, Controller, ControllerSettings
 from handd.errors import ConfigError
+from handd.hand.controller import ChannelSettings, Controller, ControllerSettings
 from handd.settings import build
 
 FIST = (1.0,) * 5

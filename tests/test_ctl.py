@@ -16,8 +16,8 @@ from typing import Any
 import pytest
 from control_helpers import FakeHand, ServerThread, wait_for
 
-from handd import ctl
-from handd.control import ControlSettings
+from handd.ops import ctl
+from handd.ops.control import ControlSettings
 
 
 @pytest.fixture
@@ -151,7 +151,7 @@ def test_a_reply_that_is_not_the_protocol_exits_5(sock_dir: Path) -> None:
 
 def test_help_documents_the_exit_codes() -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "handd.ctl", "--help"], capture_output=True, text=True, check=True
+        [sys.executable, "-m", "handd.ops.ctl", "--help"], capture_output=True, text=True, check=True
     ).stdout
     for line in (
         "0  done",

@@ -20,12 +20,12 @@ import numpy as np
 import pytest
 from daemon_helpers import DEMO_WAV, HANDD, MODEL, codes_at, env, last_codes, records, replay, write_config
 
-from handd import wavfile
 from handd.config import load_config
 from handd.daemon import AudioClock, Pipeline
+from handd.hand.ltc2605 import FakeLTC2605
+from handd.listen import wavfile
 from handd.logs import Emitter
-from handd.ltc2605 import FakeLTC2605
-from handd.notify import Notifier
+from handd.ops.notify import Notifier
 
 FULL = round(9.0 / 12.0 * 65535)  # the default channel: v_max 9 V of a 12 V full scale
 CHANNELS = "ABCDE"

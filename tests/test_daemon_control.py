@@ -49,7 +49,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.skipif(_skip_reason() is not None, r
 
 def handctl(path: Path, *args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "handd.ctl", "--socket", str(path), *args],
+        [sys.executable, "-m", "handd.ops.ctl", "--socket", str(path), *args],
         capture_output=True,
         text=True,
         timeout=30,
@@ -200,7 +200,7 @@ def test_watch_streams_the_daemons_records(
 ) -> None:
     _, path, _, _ = daemon
     watcher = subprocess.Popen(
-        [sys.executable, "-m", "handd.ctl", "--socket", str(path), "watch"],
+        [sys.executable, "-m", "handd.ops.ctl", "--socket", str(path), "watch"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from handd import data, wavfile
-from handd.classifier import LABELS
 from handd.errors import TrainingError
+from handd.learn import data
+from handd.listen import wavfile
+from handd.listen.classifier import LABELS
 
 
 def _tone(seconds: float = 0.3) -> np.ndarray:

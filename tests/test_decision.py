@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from handd.decision import Accepted, Decider, DecisionSettings, Rejected
 from handd.errors import ConfigError
+from handd.listen.decision import Accepted, Decider, DecisionSettings, Rejected
 from handd.settings import build
 
 LABELS = ("zero", "one", "two", "three", "four", "five", "on", "off", "unknown")

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from handd import evaluate, wavfile
-from handd.classifier import DEFAULT_MODEL, LABELS
+from handd.learn import evaluate
+from handd.listen import wavfile
+from handd.listen.classifier import DEFAULT_MODEL, LABELS
 
 FIXTURES = Path(__file__).parent / "data"
 U = LABELS.index("unknown")

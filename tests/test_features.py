@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from handd import features
 from handd.errors import ModelError
-from handd.features import LOGMEL, PAPER, FeatureParams
+from handd.listen import features
+from handd.listen.features import LOGMEL, PAPER, FeatureParams
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
 
 from handd.errors import ConfigError
-from handd.gestures import DEFAULT_POSES, RELAXED, GestureMachine, GestureSettings
+from handd.hand.gestures import DEFAULT_POSES, RELAXED, GestureMachine, GestureSettings
 from handd.settings import build
 
 NUMBERS = ["zero", "one", "two", "three", "four", "five"]

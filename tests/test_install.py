@@ -77,12 +77,12 @@ def test_install_reinstall_and_uninstall_into_destdir(tmp_path: Path) -> None:
         if path.is_file() and not path.is_symlink():
             assert str(root) not in path.read_text(errors="replace"), path
     probe = subprocess.run(
-        [str(venv / "bin" / "python"), "-c", "import handd.ctl; print(handd.ctl.__file__)"],
+        [str(venv / "bin" / "python"), "-c", "import handd.ops.ctl; print(handd.ops.ctl.__file__)"],
         capture_output=True, text=True, cwd=tmp_path, check=True,
     )  # fmt: skip
     assert probe.stdout.startswith(str(venv))
     help_text = subprocess.run(
-        [str(venv / "bin" / "python"), "-m", "handd.ctl", "--help"],
+        [str(venv / "bin" / "python"), "-m", "handd.ops.ctl", "--help"],
         capture_output=True,
         text=True,
         cwd=tmp_path,
@@ -146,7 +146,7 @@ def test_unedited_config_is_replaced_and_removed(tmp_path: Path) -> None:
     wheel = {"HANDD_WHEEL": str(next((tmp_path / "dist").glob("handd-*.whl"))), **FAST}
     assert _run("install", root, config, env_extra=wheel).returncode == 0
     venv_python = root / "opt" / "handd" / "bin" / "python"
-    code = "import handd.ctl; print(handd.ctl.__file__)"
+    code = "import handd.ops.ctl; print(handd.ops.ctl.__file__)"
     probe = subprocess.run([str(venv_python), "-c", code], capture_output=True, text=True, cwd=tmp_path)
     assert probe.stdout.startswith(str(root / "opt" / "handd")), probe.stderr
     config.write_text("control: {max_clients: 4}\n")

@@ -9,7 +9,7 @@ import pytest
 import smbus2
 
 from handd.errors import I2CError
-from handd.ltc2605 import (
+from handd.hand.ltc2605 import (
     ALL,
     GLOBAL_ADDRESS,
     NO_OP,

@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from handd.notify import Notifier
+from handd.ops.notify import Notifier
 
 
 @pytest.fixture

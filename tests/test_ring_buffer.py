@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from handd.ring_buffer import RingBuffer
+from handd.listen.ring_buffer import RingBuffer
 
 
 def test_read_last_across_the_wrap() -> None:

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from handd import stream_eval
-from handd.stream_eval import Utterance
+from handd.learn import stream_eval
+from handd.learn.stream_eval import Utterance
 
 
 def utterance(label: str, start: float, end: float) -> Utterance:

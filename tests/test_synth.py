@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from handd import synth, wavfile
-from handd.data import COMMANDS
+from handd.learn import synth
+from handd.learn.data import COMMANDS
+from handd.listen import wavfile
 
 needs_espeak = pytest.mark.skipif(shutil.which("espeak-ng") is None, reason="espeak-ng is not installed")
 ESPEAK_ONLY = synth.SynthSettings(

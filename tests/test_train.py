@@ -14,8 +14,9 @@ import pytest
 
 pytest.importorskip("tensorflow")
 
-from handd import augment, evaluate, features, train, wavfile
-from handd.classifier import LABELS, Classifier
+from handd.learn import augment, evaluate, train
+from handd.listen import features, wavfile
+from handd.listen.classifier import LABELS, Classifier
 
 RATE = 16000
 
@@ -139,8 +140,8 @@ def test_spec_augment_batch_masks_each_feature_differently() -> None:
 
 
 def test_noisy_windows_are_fixed_draws_over_the_background(toy_folder: Path, tmp_path: Path) -> None:
-    from handd import data
-    from handd.augment import AugmentSettings
+    from handd.learn import data
+    from handd.learn.augment import AugmentSettings
 
     dataset = data.load_folder(toy_folder)
     clips = dataset.select("val")

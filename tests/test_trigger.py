@@ -10,10 +10,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from handd import wavfile
 from handd.errors import ConfigError
+from handd.listen import wavfile
+from handd.listen.trigger import Trigger, TriggerSettings, Window
 from handd.settings import build
-from handd.trigger import Trigger, TriggerSettings, Window
 
 SR = 16000
 DATA = Path(__file__).resolve().parent / "data"

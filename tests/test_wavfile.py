@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.io import wavfile as scipy_wav
 
-from handd import wavfile
 from handd.errors import AudioError
+from handd.listen import wavfile
 
 
 def test_int16_mono_round_trip(tmp_path: Path) -> None:

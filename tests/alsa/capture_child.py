@@ -2,7 +2,7 @@
 
 Run with ``HOME`` pointing at a directory whose ``.asoundrc`` defines a ``file`` PCM whose ``infile`` is a
 FIFO (see `test_capture.write_asoundrc`). This process feeds the FIFO from a thread and opens
-`handd.capture.PyAudioSource` on that device, so the samples travel through ALSA, PortAudio's callback
+`handd.listen.capture.PyAudioSource` on that device, so the samples travel through ALSA, PortAudio's callback
 thread, the resampler and the bounded queue exactly as a microphone's would.
 
 Why a FIFO and not a plain file: ALSA's ``null`` slave has no clock, so a plain infile is read as fast as
@@ -53,7 +53,7 @@ def feed_fifo(fifo: Path, payload: bytes, done: threading.Event) -> None:
 
 
 async def capture(args: argparse.Namespace, records: list[dict[str, Any]]) -> np.ndarray:
-    from handd.capture import CaptureSettings, PyAudioSource
+    from handd.listen.capture import CaptureSettings, PyAudioSource
 
     device: str | int = int(args.device) if args.device.isdigit() else args.device
     settings = CaptureSettings(

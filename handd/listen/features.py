@@ -115,7 +115,7 @@ def compute(audio: npt.NDArray[Any], params: FeatureParams = PAPER, rate: int = 
     """The feature of one window: int16 audio (or float in int16 units) at any ``rate``, resampled, 1 s.
 
     A window that is not exactly ``window_samples`` long after resampling is zero-padded or cut at the end:
-    callers that care which second is used choose it first (see `handd.wavfile.one_second`).
+    callers that care which second is used choose it first (see `handd.listen.wavfile.one_second`).
     """
     x = to_int16_units(np.asarray(audio))
     if x.ndim != 1:

@@ -32,13 +32,10 @@ from typing import Any, Literal
 
 from handd.errors import ConfigError
 from handd.settings import setting
+from handd.vocabulary import FINGERS, RELAXED, Pose5
 
 State = Literal["disarmed", "armed", "override", "stopped", "fault"]
 STATES: tuple[State, ...] = ("disarmed", "armed", "override", "stopped", "fault")
-FINGERS = ("thumb", "index", "middle", "ring", "little")
-RELAXED: tuple[float, ...] = (0.0,) * len(FINGERS)
-
-Pose5 = tuple[float, float, float, float, float]
 
 # DESIGN.md: the digit is the number of extended fingers; order thumb, index, middle, ring, little.
 DEFAULT_POSES: Mapping[str, Pose5] = MappingProxyType(

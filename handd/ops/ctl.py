@@ -36,9 +36,9 @@ import time
 from collections.abc import Iterator, Sequence
 from typing import Any, TextIO
 
-from handd.control import parse_pose
 from handd.errors import ControlError
-from handd.gestures import FINGERS
+from handd.ops.control import parse_pose
+from handd.vocabulary import FINGERS
 
 DEFAULT_SOCKET = "/run/handd/control.sock"
 EXIT_OK = 0

@@ -12,12 +12,12 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from handd.actuator import Actuator
-from handd.control import Broadcast, Subscription
-from handd.controller import Controller
 from handd.errors import ControlError
-from handd.gestures import GestureMachine, GestureResult
+from handd.hand.actuator import Actuator
+from handd.hand.controller import Controller
+from handd.hand.gestures import GestureMachine, GestureResult
 from handd.logs import Record
+from handd.pubsub import Broadcast, Subscription
 
 Clock = Callable[[], float]
 

@@ -41,8 +41,8 @@ import numpy as np
 import numpy.typing as npt
 
 from handd.errors import ConfigError
-from handd.features import SAMPLE_RATE, WINDOW_SAMPLES
-from handd.ring_buffer import RingBuffer
+from handd.listen.features import SAMPLE_RATE, WINDOW_SAMPLES
+from handd.listen.ring_buffer import RingBuffer
 from handd.settings import setting
 
 Float64Array = npt.NDArray[np.float64]
@@ -132,7 +132,7 @@ class Window:
     """One second of audio to classify and where it sits in the stream (audio time, seconds)."""
 
     samples: Float64Array
-    """(16000,) float64 in int16 units, like `handd.wavfile.read`."""
+    """(16000,) float64 in int16 units, like `handd.listen.wavfile.read`."""
     start_t: float
     end_t: float
     speech_start_t: float

@@ -6,7 +6,8 @@ bundled on PyPI (length, noise and rhythm scales). A seed decides every voice ch
 the same files; a file already in the cache is not made again. Clips are stored as 16 kHz int16 mono with
 the silence around the word trimmed, in ``<cache>/<engine>/<label>/<word>__<voice>.wav``.
 
-Synthetic speech only ever trains a model: validation and test sets are real speakers (see `handd.data`).
+Synthetic speech only ever trains a model: validation and test sets are real speakers
+(see `handd.learn.data`).
 """
 
 from __future__ import annotations
@@ -25,9 +26,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from handd import wavfile
-from handd.data import COMMANDS, SPEECH_COMMANDS_WORDS, Clip, label_of
 from handd.errors import TrainingError
+from handd.learn.data import COMMANDS, SPEECH_COMMANDS_WORDS, Clip, label_of
+from handd.listen import wavfile
 from handd.settings import setting
 
 # Words that sound like a command, then other Speech Commands words, then everyday words a hand user says.

@@ -17,13 +17,13 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from handd import features
 from handd.errors import ModelError
-from handd.features import FeatureParams
+from handd.listen import features
+from handd.listen.features import FeatureParams
 
 LABELS: tuple[str, ...] = ("zero", "one", "two", "three", "four", "five", "on", "off", "unknown")
 SIDECAR_FORMAT = "handd-model/1"
-DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "kws.tflite"
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "kws.tflite"
 
 
 def sidecar_path(model_path: str | Path) -> Path:

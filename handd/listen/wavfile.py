@@ -10,7 +10,7 @@ import numpy as np
 import numpy.typing as npt
 
 from handd.errors import AudioError
-from handd.features import SAMPLE_RATE, WINDOW_SAMPLES, resample
+from handd.listen.features import SAMPLE_RATE, WINDOW_SAMPLES, resample
 
 Float64Array = npt.NDArray[np.float64]
 

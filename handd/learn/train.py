@@ -2,9 +2,10 @@
 
 ``handd train DATA --arch paper|kws --out models/X.tflite``:
 
-1. `handd.data` loads DATA and splits it by speaker; `handd.synth` adds synthetic speech to train only.
-2. Every training clip becomes ``copies`` augmented 1 s windows (`handd.augment`), every val/test clip its
-   clean 1 s window (as `handd classify` takes it) and the same window once more over the background noise
+1. `handd.learn.data` loads DATA and splits it by speaker; `handd.learn.synth` adds synthetic speech to train
+   only.
+2. Every training clip becomes ``copies`` augmented 1 s windows (`handd.learn.augment`), every val/test clip
+   its clean 1 s window (as `handd classify` takes it) and the same window once more over the background noise
    at 5-30 dB SNR (as the daemon hears a word in a room, and as `handd eval stream` mixes it, for the
    report); their features are computed once, in 2 processes, and cached under ``--cache`` keyed by
    everything that decides them.
@@ -35,12 +36,14 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from handd import __version__, data, evaluate, features, synth, wavfile
-from handd.augment import NOISY_SNR_DB, Augmenter, AugmentSettings, noisy_window
-from handd.classifier import LABELS, SIDECAR_FORMAT, Classifier, sha256_of, sidecar_path
-from handd.data import Clip
+from handd import __version__
 from handd.errors import AudioError, TrainingError
-from handd.features import FeatureParams
+from handd.learn import data, evaluate, synth
+from handd.learn.augment import NOISY_SNR_DB, Augmenter, AugmentSettings, noisy_window
+from handd.learn.data import Clip
+from handd.listen import features, wavfile
+from handd.listen.classifier import LABELS, SIDECAR_FORMAT, Classifier, sha256_of, sidecar_path
+from handd.listen.features import FeatureParams
 from handd.settings import setting
 
 ARCHITECTURES = ("paper", "kws")
@@ -230,8 +233,8 @@ def feature_set(
     mode: WindowMode,
 ) -> FeatureSet:
     """Features of ``clips``, cached on disk: ``augmented`` copies (training), the ``clean`` 1 s window, or
-    that window ``noisy`` (`handd.augment.noisy_window`: one fixed draw per clip, so every run is scored on
-    the same noisy windows)."""
+    that window ``noisy`` (`handd.learn.augment.noisy_window`: one fixed draw per clip, so every run is scored
+    on the same noisy windows)."""
     copies = settings.copies if mode == "augmented" else 1
     decided_by: dict[str, Any] | None = None
     if mode == "augmented":
@@ -561,7 +564,7 @@ def export_int8(model: Any, representative: npt.NDArray[np.float32], out: Path) 
 
 
 def _quantization_entries(model_path: Path) -> dict[str, Any]:
-    from handd.classifier import make_interpreter
+    from handd.listen.classifier import make_interpreter
 
     interpreter = make_interpreter(model_path)
     entries: dict[str, Any] = {}

@@ -30,8 +30,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from handd.errors import ConfigError
-from handd.gestures import FINGERS
 from handd.settings import setting
+from handd.vocabulary import FINGERS
 
 ChannelName = Literal["A", "B", "C", "D", "E", "F", "G", "H"]
 Finger = Literal["thumb", "index", "middle", "ring", "little", "none"]

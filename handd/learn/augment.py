@@ -15,9 +15,9 @@ from fractions import Fraction
 import numpy as np
 import numpy.typing as npt
 
-from handd.features import SAMPLE_RATE
+from handd.listen.features import SAMPLE_RATE
+from handd.listen.wavfile import one_second
 from handd.settings import setting
-from handd.wavfile import one_second
 
 Samples = npt.NDArray[np.float64]
 

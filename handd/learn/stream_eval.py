@@ -36,9 +36,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from handd import data, wavfile
-from handd.classifier import LABELS
-from handd.features import SAMPLE_RATE
+from handd.learn import data
+from handd.listen import wavfile
+from handd.listen.classifier import LABELS
+from handd.listen.features import SAMPLE_RATE
 from handd.logs import Emitter, Record
 
 if TYPE_CHECKING:
@@ -253,14 +254,14 @@ def _poisson_interval(count: int) -> tuple[float, float]:
 
 async def _replay(config: Config, wav: Path) -> tuple[list[Record], float]:
     from handd.daemon import AudioClock, Pipeline
-    from handd.ltc2605 import FakeLTC2605
-    from handd.notify import Notifier
+    from handd.hand.ltc2605 import FakeLTC2605
+    from handd.ops.notify import Notifier
 
     records: list[Record] = []
     emit = Emitter(log=False)
     emit.add_listener(records.append)
     clock = AudioClock()
-    from handd.capture import WavSource
+    from handd.listen.capture import WavSource
 
     source = WavSource(wav, loop=False, realtime=False, chunk_samples=config.audio.capture.chunk_samples)
     bus = FakeLTC2605(address=config.actuator.address, clock=clock.now, emit=emit)

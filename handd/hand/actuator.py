@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from handd.errors import I2CError
-from handd.ltc2605 import (
+from handd.hand.ltc2605 import (
     ALL,
     CHANNELS,
     CODE_MAX,

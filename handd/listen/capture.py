@@ -29,9 +29,9 @@ from typing import Any, Protocol, TypeVar, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from handd import wavfile
 from handd.errors import CaptureError, ConfigError
-from handd.features import SAMPLE_RATE
+from handd.listen import wavfile
+from handd.listen.features import SAMPLE_RATE
 from handd.settings import setting
 
 Int16Array = npt.NDArray[np.int16]

@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from handd import features, wavfile
-from handd.classifier import DEFAULT_MODEL, LABELS, Classifier
 from handd.errors import AudioError, HanddError
+from handd.listen import features, wavfile
+from handd.listen.classifier import DEFAULT_MODEL, LABELS, Classifier
 
 UNKNOWN = LABELS.index("unknown")
 THRESHOLDS: tuple[float, ...] = (0.5, 0.7)
@@ -239,10 +239,10 @@ def main_clips(
     """``handd eval clips``: each model on the chosen split of a labelled folder; markdown on stdout.
 
     With ``noisy``, each clip is scored once more over the folder's background noise at 5-30 dB SNR
-    (`handd.augment.noisy_window`, the same windows as the noisy rows of `handd train`'s report).
+    (`handd.learn.augment.noisy_window`, the same windows as the noisy rows of `handd train`'s report).
     """
-    from handd import data
-    from handd.augment import noisy_window
+    from handd.learn import data
+    from handd.learn.augment import noisy_window
 
     try:
         dataset = data.load_folder(folder)
