@@ -35,6 +35,7 @@ def run(
     found, notes = variants(models, export_floats=export_floats)
     windows = [wavfile.one_second(wavfile.read(clip.path)) for clip in clips]
     truth = [clip.label for clip in clips]
+    speakers, sources = [clip.speaker for clip in clips], [clip.source for clip in clips]
     config = Config()
     rows = []
     for variant in found:
@@ -66,7 +67,7 @@ def run(
                     "path": str(variant.path),
                     "precision": variant.precision,
                     "rule": rule,
-                    "accuracy": common.score(truth, labels),
+                    "accuracy": common.score(truth, labels, speakers, sources),
                     "by_source": _by_source(clips, labels),
                     **({"threshold_sweep": sweep} if rule.startswith("classify") else {}),
                 }
@@ -83,6 +84,10 @@ def run(
     }
     common.write_json(out / "accuracy.json", result)
     return result
+
+
+def _interval(bounds: Sequence[float]) -> str:
+    return f"{100 * bounds[0]:.1f}-{100 * bounds[1]:.1f}"
 
 
 def _by_source(clips: Sequence[BenchClip], labels: Sequence[str]) -> dict[str, dict[str, float]]:
@@ -116,8 +121,9 @@ def markdown(result: dict[str, Any]) -> str:
                 row["model"],
                 row["rule"],
                 a["clips"],
+                common.balanced_cell(a),
+                common.balanced_cell(a, "unknown_accepted"),
                 common.pct(a["balanced_accuracy"]),
-                common.pct(a["accuracy"]),
                 common.pct(a["unknown_accepted"]),
                 *(common.pct(recall.get(k)) for k in labels),
             ]
@@ -128,14 +134,31 @@ def markdown(result: dict[str, Any]) -> str:
                 "model",
                 "rule",
                 "clips",
-                "balanced acc",
-                "accuracy",
-                "unknown accepted",
+                "speaker-balanced acc (95 % interval)",
+                "unknown accepted, speaker-balanced",
+                "clip-counted bal acc",
+                "clip-counted unknown accepted",
                 *(f"recall {k}" for k in labels),
             ],
             table,
         )
     )
+    by_source = [
+        [row["model"], row["rule"], s["group"], s["clips"], s["speakers"],
+         f"{common.pct(s['balanced_accuracy'])} ({_interval(s['balanced_accuracy_ci95'])})",
+         f"{common.pct(s['unknown_accepted'])} ({_interval(s['unknown_accepted_ci95'])})"
+         if "unknown" in s["per_class_recall"] else "-"]
+        for row in result["rows"] if "speaker_balanced" in row["accuracy"]
+        for s in row["accuracy"]["speaker_balanced"]["by_source"]
+    ]  # fmt: skip
+    if by_source:
+        lines += ["", "By source, speaker-balanced within the source (95 % intervals):", ""]
+        lines.append(
+            common.md_table(
+                ["model", "rule", "source", "clips", "speakers", "balanced acc", "unknown accepted"],
+                by_source,
+            )
+        )
     sweeps = [row for row in result["rows"] if "threshold_sweep" in row]
     if sweeps:
         lines += [

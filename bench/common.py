@@ -166,15 +166,42 @@ def stratified(clips: Sequence[BenchClip], per_class: int, seed: int = 0) -> lis
     return out
 
 
-def score(truth: Sequence[str], predicted: Sequence[str]) -> dict[str, Any]:
-    """Per-class recall, balanced accuracy, accuracy, unknown accepted and the confusion matrix."""
-    from handd.learn.evaluate import confusion, scores_of
+def score(
+    truth: Sequence[str],
+    predicted: Sequence[str],
+    speakers: Sequence[str] | None = None,
+    sources: Sequence[str] | None = None,
+) -> dict[str, Any]:
+    """Per-class recall, balanced accuracy, accuracy, unknown accepted and the confusion matrix; with
+    ``speakers`` and ``sources``, also ``speaker_balanced`` (`handd.learn.evaluate.people`: each speaker
+    counted once within a class, per source, with 95 % intervals)."""
+    from handd.learn.evaluate import confusion, people, scores_of
 
     y = np.array([LABELS.index(t) for t in truth], np.int64)
     p = np.array([LABELS.index(t) for t in predicted], np.int64)
     result = scores_of(y, p)
     result["confusion"] = confusion(y, p).tolist()
+    if speakers is not None and sources is not None and len(y):
+        result["speaker_balanced"] = people(y, p, speakers, sources).to_dict()
     return result
+
+
+def balanced_value(accuracy: dict[str, Any], key: str = "balanced_accuracy") -> float:
+    """The speaker-balanced figure where `score` has it, else the clip-counted one."""
+    people = accuracy.get("speaker_balanced")
+    return float(people["overall"][key] if people else accuracy[key])
+
+
+def balanced_cell(accuracy: dict[str, Any], key: str = "balanced_accuracy") -> str:
+    """The speaker-balanced figure with its interval where `score` has it, else the clip-counted one."""
+    people = accuracy.get("speaker_balanced")
+    if not people:
+        return pct(accuracy[key])
+    overall = people["overall"]
+    if key == "unknown_accepted" and "unknown" not in overall["per_class_recall"]:
+        return "-"
+    low, high = overall[f"{key}_ci95"]
+    return f"{pct(overall[key])} ({100 * low:.1f}-{100 * high:.1f})"
 
 
 def summarize_ms(seconds: Iterable[float]) -> dict[str, float]:

@@ -263,6 +263,7 @@ def worker(system: str, clips_file: Path, out_file: Path, options: dict[str, Any
                 "path": clip.path,
                 "label": clip.label,
                 "source": clip.source,
+                "speaker": clip.speaker,
                 "predicted": output.label,
                 "text": output.text,
                 "cpu_ms": round(cpu * 1000, 3),
@@ -327,7 +328,12 @@ def summarize(raw: dict[str, Any], name: str, label_key: str = "predicted") -> d
         "name": name,
         "system": raw["system"],
         "options": raw["options"],
-        "accuracy": common.score([row["label"] for row in rows], [row[label_key] for row in rows]),
+        "accuracy": common.score(
+            [row["label"] for row in rows],
+            [row[label_key] for row in rows],
+            [row.get("speaker", row["path"]) for row in rows],
+            [row.get("source", "") for row in rows],
+        ),
         "accuracy_by_source": _by_source(rows, label_key),
         "cpu_per_clip": common.summarize_ms(cpu),
         "wall_per_clip": common.summarize_ms(row["wall_ms"] / 1000 for row in rows),
@@ -452,11 +458,14 @@ def ratios(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 "peer_cpu_over_handd": round(
                     row["cpu_per_clip"]["mean_ms"] / ours["cpu_per_clip"]["mean_ms"], 1
                 ),
+                # Speaker-balanced where both have it (`common.balanced_value`).
                 "balanced_accuracy_handd_minus_peer": round(
-                    ours["accuracy"]["balanced_accuracy"] - row["accuracy"]["balanced_accuracy"], 4
+                    common.balanced_value(ours["accuracy"]) - common.balanced_value(row["accuracy"]), 4
                 ),
                 "unknown_accepted_handd_minus_peer": round(
-                    ours["accuracy"]["unknown_accepted"] - row["accuracy"]["unknown_accepted"], 4
+                    common.balanced_value(ours["accuracy"], "unknown_accepted")
+                    - common.balanced_value(row["accuracy"], "unknown_accepted"),
+                    4,
                 ),
                 "peer_peak_rss_over_handd": round(
                     row["memory"]["peak_rss_mb"] / ours["memory"]["peak_rss_mb"], 2
@@ -482,8 +491,9 @@ def markdown(result: dict[str, Any]) -> str:
             [
                 row["name"],
                 row["clips"],
+                common.balanced_cell(a),
+                common.balanced_cell(a, "unknown_accepted"),
                 common.pct(a["balanced_accuracy"]),
-                common.pct(a["accuracy"]),
                 common.pct(a["unknown_accepted"]),
                 f"{c['mean_ms']:.2f}",
                 f"{c['median_ms']:.2f}",
@@ -497,9 +507,10 @@ def markdown(result: dict[str, Any]) -> str:
             [
                 "system",
                 "clips",
-                "balanced acc",
-                "accuracy",
-                "unknown accepted",
+                "speaker-balanced acc (95 % interval)",
+                "unknown accepted, speaker-balanced",
+                "clip-counted bal acc",
+                "clip-counted unknown accepted",
                 "CPU ms/clip mean",
                 "median",
                 "p99",

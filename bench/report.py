@@ -147,7 +147,7 @@ def plot_cpu_vs_accuracy(results: dict[str, dict[str, Any]], path: Path) -> bool
     placed: list[tuple[float, float]] = []
     for row in results["peers"]["systems"]:
         cpu = row["cpu_per_clip"]["mean_ms"]
-        balanced = 100 * row["accuracy"]["balanced_accuracy"]
+        balanced = 100 * common.balanced_value(row["accuracy"])
         marker = "o" if row["system"].startswith("handd-") else "s"
         ax.scatter([cpu], [balanced], s=30 + row["memory"]["peak_rss_mb"] / 2, marker=marker, alpha=0.7)
         # Labels of points that sit on top of each other (the two handd rules often do) are stacked.
@@ -159,7 +159,7 @@ def plot_cpu_vs_accuracy(results: dict[str, dict[str, Any]], path: Path) -> bool
     cpus = [row["cpu_per_clip"]["mean_ms"] for row in results["peers"]["systems"]]
     ax.set_xlim(min(cpus) / 2, max(cpus) * 6)
     ax.set_xlabel("CPU ms per clip (mean, 1 thread, log scale)")
-    ax.set_ylabel("balanced 9-class accuracy, %")
+    ax.set_ylabel("speaker-balanced 9-class accuracy, %")
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3, which="both")
     ax.set_title("CPU against accuracy, same clips, same machine (marker area ~ peak RSS)", fontsize=9)
@@ -194,8 +194,9 @@ def headline(results: dict[str, dict[str, Any]]) -> list[str]:
             ours = next(r for r in p["systems"] if r["name"] == name)
             a, c, m = ours["accuracy"], ours["cpu_per_clip"], ours["memory"]
             lines.append(
-                f"- **{ours['name']}**: balanced accuracy {common.pct(a['balanced_accuracy'])}, unknown "
-                f"accepted {common.pct(a['unknown_accepted'])}, {c['mean_ms']:.2f} ms CPU per clip, "
+                f"- **{ours['name']}**: speaker-balanced accuracy {common.balanced_cell(a)}, unknown "
+                f"accepted {common.balanced_cell(a, 'unknown_accepted')}, "
+                f"{c['mean_ms']:.2f} ms CPU per clip, "
                 f"{m['model_rss_mb']:.0f} MB RSS added by loading it, peak RSS {m['peak_rss_mb']:.0f} MB."
             )
         ours_name = p["ratios"][0]["handd"]
@@ -203,9 +204,10 @@ def headline(results: dict[str, dict[str, Any]]) -> list[str]:
             peer = next(s for s in p["systems"] if s["name"] == r["peer"])
             pa, pc, pm = peer["accuracy"], peer["cpu_per_clip"], peer["memory"]
             lines.append(
-                f"- **{peer['name']}**: {common.pct(pa['balanced_accuracy'])} balanced accuracy "
+                f"- **{peer['name']}**: {common.balanced_cell(pa)} speaker-balanced accuracy "
                 f"({100 * r['balanced_accuracy_handd_minus_peer']:+.1f} points for {ours_name}), "
-                f"unknown accepted {common.pct(pa['unknown_accepted'])}, {pc['mean_ms']:.1f} ms CPU per clip "
+                f"unknown accepted {common.balanced_cell(pa, 'unknown_accepted')}, "
+                f"{pc['mean_ms']:.1f} ms CPU per clip "
                 f"(**{r['peer_cpu_over_handd']:g}x** handd's), {pm['model_rss_mb']:.0f} MB RSS added, "
                 f"peak RSS {pm['peak_rss_mb']:.0f} MB."
             )

@@ -159,7 +159,7 @@ def test_report_from_results_has_headline_tables_and_plots(tmp_path: Path) -> No
     page = report.build(tmp_path, models=tmp_path)
     text = page.read_text()
     assert "**400x** handd's" in text
-    assert "| handd-kws (daemon decision) | 4 | 100.0 % |" in text
+    assert "| handd-kws (daemon decision) | 4 | 100.0 % (" in text, "speaker-balanced, with its interval"
     assert "pocketsphinx-kws: not run (not installed)" in text
     assert common.cpu_model() in text
     for picture in ("confusion.png", "cpu_vs_accuracy.png"):
@@ -227,8 +227,8 @@ def test_quick_bench_writes_well_formed_results(tiny: Path, tmp_path: Path) -> N
 
     page = (out / "REPORT.md").read_text()
     assert "| model | threads | XNNPACK | resample |" in page
-    assert "| system | clips | balanced acc |" in page
-    assert "| model | rule | clips | balanced acc |" in page
+    assert "| system | clips | speaker-balanced acc (95 % interval) |" in page
+    assert "| model | rule | clips | speaker-balanced acc (95 % interval) |" in page
     assert "## Headline" in page and "![Confusion matrices](confusion.png)" in page
     assert (out / "latency.png").is_file() and (out / "cpu_vs_accuracy.png").is_file()
 

@@ -62,13 +62,113 @@ def test_report_writes_markdown_confusion_and_curves(tmp_path: Path) -> None:
             "val_accuracy": [0.4, 0.7],
         },
     )
-    report.add("test", "int8", y, probs, ["a", "a", "b", "b"])
+    report.add("test", "int8", y, probs, ["a", "a", "b", "b"], ["p", "p", "q", "r"])
     text = report.write(tmp_path)
     assert (tmp_path / "summary.md").read_text() == text
     assert (tmp_path / "confusion_test_int8.png").stat().st_size > 1000
     assert (tmp_path / "curves.png").stat().st_size > 1000
     assert "| test | int8 | 4 | 50.0 % | 50.0 % | 50.0 % |" in text
-    assert "| test | int8 | b | 2 | 50.0 % |" in text
+    assert "| test | int8 | b | 2 | 2 | 50.0 % (" in text, "source b: its two speakers' unknown clips"
+
+
+# -- speaker-balanced figures ------------------------------------------------------------------------------
+
+
+def _people_case() -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """zero: A says it 10 times (all right), B once (wrong); unknown: A twice (one accepted), C twice."""
+    y = np.array([0] * 11 + [U] * 4)
+    predicted = np.array([0] * 10 + [U] + [U, 3] + [U, U])
+    speakers = ["A"] * 10 + ["B"] + ["A", "A", "C", "C"]
+    return y, predicted, speakers
+
+
+def test_speaker_balanced_counts_each_speaker_once_within_a_class() -> None:
+    y, predicted, speakers = _people_case()
+    score = evaluate.speaker_balanced(y, predicted, speakers)
+    assert score.per_class_recall == {"zero": 0.5, "unknown": 0.75}, "A's ten takes weigh as B's one"
+    assert score.per_class_speakers == {"zero": 2, "unknown": 2}
+    assert score.balanced_accuracy == pytest.approx((0.5 + 0.75) / 2)
+    assert score.unknown_accepted == pytest.approx(0.25)
+    assert score.clip_balanced_accuracy == pytest.approx((10 / 11 + 3 / 4) / 2)
+    assert (score.clips, score.speakers) == (15, 3)
+    weights = evaluate.speaker_weights(y, speakers)
+    assert weights.sum() == pytest.approx(1.0)
+    assert float(weights @ (predicted == y)) == pytest.approx(score.balanced_accuracy)
+    assert weights[0] == pytest.approx(1 / (10 * 2 * 2)) and weights[10] == pytest.approx(1 / (1 * 2 * 2))
+
+
+def test_speaker_balanced_intervals_hold_the_figure_and_are_seeded() -> None:
+    y, predicted, speakers = _people_case()
+    score = evaluate.speaker_balanced(y, predicted, speakers)
+    low, high = score.balanced_accuracy_ci95
+    assert 0.0 <= low <= score.balanced_accuracy <= high <= 1.0 and high - low > 0.1, "3 people: wide"
+    low, high = score.unknown_accepted_ci95
+    assert 0.0 <= low <= score.unknown_accepted <= high <= 1.0
+    assert evaluate.speaker_balanced(y, predicted, speakers) == score
+
+
+def test_one_speaker_gets_the_jeffreys_interval_of_their_clips() -> None:
+    from scipy.stats import beta
+
+    y = np.zeros(50, np.int64)
+    predicted = np.array([0] * 45 + [1] * 5)
+    score = evaluate.speaker_balanced(y, predicted, ["solo"] * 50)
+    low, high = beta.ppf([0.025, 0.975], 45.5, 5.5)
+    assert score.balanced_accuracy == pytest.approx(0.9)
+    assert score.balanced_accuracy_ci95[0] == pytest.approx(low)  # the clips' bootstrap is narrower here
+    assert high <= score.balanced_accuracy_ci95[1] <= high + 0.03
+    perfect = evaluate.speaker_balanced(y, y, ["solo"] * 50)
+    assert perfect.balanced_accuracy == 1.0 and 0.94 < perfect.balanced_accuracy_ci95[0] < 0.999
+
+
+def test_more_speakers_narrow_the_interval_and_it_covers_the_truth() -> None:
+    rng = np.random.default_rng(3)
+
+    def sample(people: int) -> tuple[np.ndarray, np.ndarray, list[str], float]:
+        recall = rng.beta(8, 2, size=people)  # each person's own recall; the population mean is 0.8
+        y = np.zeros(people * 20, np.int64)
+        right = rng.random(people * 20) < np.repeat(recall, 20)
+        return y, np.where(right, 0, U), [f"s{i}" for i in np.repeat(np.arange(people), 20)], 0.8
+
+    widths = {}
+    for people in (5, 80):
+        y, predicted, speakers, _ = sample(people)
+        low, high = evaluate.speaker_balanced(y, predicted, speakers, replicates=500).balanced_accuracy_ci95
+        widths[people] = high - low
+    assert widths[80] < widths[5] / 2
+    covered = 0
+    for _ in range(100):
+        y, predicted, speakers, truth = sample(30)
+        low, high = evaluate.speaker_balanced(y, predicted, speakers, replicates=400).balanced_accuracy_ci95
+        covered += low <= truth <= high
+    assert covered >= 88, f"the 95 % interval held the population mean {covered} times in 100"
+
+
+def test_people_scores_each_source_and_the_speech_commands_group() -> None:
+    y = np.array([0, 0, 0, 0, 1, 1, U, U])
+    predicted = np.array([0, 0, 0, 1, 1, 1, U, 2])
+    sources = ["fsdd", "fsdd", "fsdd", "sc2test", "sc2gap", "sc2test", "sc2test", "sc2gap"]
+    speakers = ["theo", "theo", "theo", "ab12", "ab12", "cd34", "cd34", "ef56"]
+    report = evaluate.people(y, predicted, speakers, sources)
+    rows = {row.group: row for row in report.by_source}
+    assert list(rows) == ["fsdd", "sc2gap", "sc2test", "speech commands"]
+    assert report.overall.per_class_recall["zero"] == pytest.approx(0.5), "theo 3/3, ab12 0/1"
+    group = rows["speech commands"]
+    assert group.speakers == 3, "ab12 is one person in sc2test and sc2gap"
+    assert group.per_class_recall == {"zero": 0.0, "one": 1.0, "unknown": 0.5}
+    assert rows["fsdd"].balanced_accuracy == 1.0 and rows["fsdd"].unknown_accepted == 0.0
+    assert "| speech commands | 5 | 3 |" in report.markdown()
+    only_one = evaluate.people(y[:4], predicted[:4], speakers[:4], ["fsdd"] * 3 + ["sc2test"])
+    assert [row.group for row in only_one.by_source] == ["fsdd", "sc2test"], (
+        "a group of one source is that source"
+    )
+
+
+def test_speaker_balanced_refuses_mismatched_inputs() -> None:
+    with pytest.raises(ValueError, match="speakers"):
+        evaluate.speaker_balanced(np.array([0, 1]), np.array([0, 1]), ["a"])
+    with pytest.raises(ValueError, match="no clips"):
+        evaluate.speaker_balanced(np.array([], np.int64), np.array([], np.int64), [])
 
 
 needs_model = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="models/kws.tflite not trained yet")

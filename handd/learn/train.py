@@ -83,6 +83,8 @@ class FeatureSet:
     y: npt.NDArray[np.int64]
     """(n,) label indices into `LABELS`."""
     sources: list[str]
+    speakers: list[str]
+    """(n,) who said each clip (the speaker-balanced figures count people, `evaluate.speaker_balanced`)."""
 
 
 @dataclass
@@ -198,7 +200,7 @@ def run(
     sidecar.update(_quantization_entries(out))
     write_sidecar(out, sidecar)
     classifier = Classifier.load(out)
-    metrics: dict[str, Any] = {"float": {}, "int8": {}}
+    metrics: dict[str, Any] = {"float": {}, "int8": {}, "speaker_balanced": {"float": {}, "int8": {}}}
     report = evaluate.Report(title=f"{settings.arch} ({out.name})")
     splits = [("val", val_set), ("test", test_set)] + [(f"{k} noisy", v) for k, v in noisy.items()]
     for name, split_set in splits:
@@ -206,10 +208,12 @@ def run(
             continue
         float_probs = model.predict(split_set.x[..., None], batch_size=256, verbose=0)
         int8_probs = evaluate.int8_scores(classifier, split_set.x)
-        metrics["float"][name] = evaluate.metrics(split_set.y, float_probs)
-        metrics["int8"][name] = evaluate.metrics(split_set.y, int8_probs)
-        report.add(name, "float", split_set.y, float_probs, split_set.sources)
-        report.add(name, "int8", split_set.y, int8_probs, split_set.sources)
+        for variant, probs in (("float", float_probs), ("int8", int8_probs)):
+            result = report.add(name, variant, split_set.y, probs, split_set.sources, split_set.speakers)
+            metrics[variant][name] = result.metrics
+            metrics["speaker_balanced"][variant][name] = {
+                rule: people.to_dict() for rule, people in result.people.items()
+            }
     sidecar["metrics"] = metrics
     sidecar["training"]["minutes"] = round((time.monotonic() - started) / 60, 1)
     write_sidecar(out, sidecar)
@@ -244,9 +248,10 @@ def feature_set(
     key = _cache_key(clips, params, decided_by, copies, settings.seed)
     path = cache / "features" / f"{key}.npz"
     sources = [clip.source for clip in clips for _ in range(copies)]
+    speakers = [clip.speaker for clip in clips for _ in range(copies)]
     if path.is_file():
         stored = np.load(path)
-        return FeatureSet(stored["x"].astype(np.float32), stored["y"], sources)
+        return FeatureSet(stored["x"].astype(np.float32), stored["y"], sources, speakers)
     jobs = [(i, clip.path, mode, copies) for i, clip in enumerate(clips)]
     global _WORKER
     _WORKER = (params, Augmenter(augment_cfg, noise), settings.seed)
@@ -266,7 +271,7 @@ def feature_set(
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path.with_suffix(".part.npz"), x=x, y=y)
     path.with_suffix(".part.npz").replace(path)
-    return FeatureSet(x.astype(np.float32), y, sources)
+    return FeatureSet(x.astype(np.float32), y, sources, speakers)
 
 
 WindowMode = Literal["augmented", "clean", "noisy"]
