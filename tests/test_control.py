@@ -156,7 +156,12 @@ def test_fuzz_parse_request_random_bytes(line: bytes) -> None:
 
 
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=8),
+    st.none()
+    | st.booleans()
+    | st.integers()
+    | st.integers(min_value=10**300, max_value=10**320)  # beyond float range
+    | st.floats(allow_nan=False)
+    | st.text(max_size=8),
     lambda inner: st.lists(inner, max_size=6) | st.dictionaries(st.text(max_size=5), inner, max_size=4),
     max_leaves=12,
 )
@@ -637,3 +642,59 @@ def test_fuzz_live_server(server: ServerThread, hand: FakeHand, lines: list[byte
         client.close()
     assert [op for op, _ in hand.requests] == expected
     assert Client(server.path).ask({"op": "ping"})["pong"] is True
+
+
+# ------------------------------------------------------------------------------------------ hostile values
+
+HUGE = 10**309  # 310 digits: float() of it raises OverflowError
+HOSTILE_VALUES: list[Any] = [
+    HUGE,
+    -HUGE,
+    2**64,
+    1e308 * 10,  # json.dumps writes Infinity: bad_json
+    float("nan"),
+    True,
+    None,
+    [0.5],
+    [[0, 0, 0, 0, 0]],
+    {"a": 1},
+    "1",
+]
+
+
+@pytest.mark.parametrize("value", HOSTILE_VALUES, ids=lambda v: repr(v)[:12])
+@pytest.mark.parametrize("where", ["pose_item", "pose", "n", "id"])
+def test_every_control_value_is_refused_with_a_code_never_a_traceback(where: str, value: Any) -> None:
+    request: dict[str, Any]
+    if where == "pose_item":
+        request = {"op": "override", "pose": [value, 0, 0, 0, 0]}
+    elif where == "pose":
+        request = {"op": "override", "pose": value}
+    elif where == "n":
+        request = {"op": "history", "n": value}
+    else:
+        request = {"op": "status", "id": value}
+    line = json.dumps(request).encode()
+    try:
+        parsed = parse_request(line)
+    except ControlError as error:
+        assert error.code in ("bad_args", "bad_json"), error
+        assert len(str(error)) < 200  # a 310-digit number is not echoed back whole
+        return
+    # Only a string id, or no id at all, survives.
+    assert where == "id" and value in ("1", None), parsed
+
+
+def test_a_310_digit_pose_gets_bad_args_and_the_connection_stays_usable(
+    sock_dir: Path, hand: FakeHand
+) -> None:
+    server = ServerThread(ControlSettings(socket_path=str(sock_dir / "control.sock")), hand)
+    client = Client(server.path)
+    line = b'{"op": "override", "pose": [1' + b"0" * 309 + b', 0, 0, 0, 0], "id": 1}\n'
+    reply = client.ask(line)
+    assert reply["ok"] is False and reply["error"] == "bad_args" and reply["message"]
+    assert client.ask({"op": "ping"})["pong"] is True
+    assert hand.requests == []
+    assert server.events("control_bad_request")[-1]["error"] == "bad_args"
+    client.close()
+    server.stop()

@@ -181,7 +181,12 @@ def parse_request(line: bytes, max_line_bytes: int = 4096) -> Request:
     op = data.pop("op")
     if not isinstance(op, str) or op not in OPS:
         raise ControlError("unknown_op", f"unknown op {_short(repr(op))}; ops: {', '.join(OPS)}")
-    args = _parse_args(op, data)
+    try:
+        args = _parse_args(op, data)
+    except (ArithmeticError, TypeError, ValueError, RecursionError) as error:
+        # A backstop: `number` and `parse_pose` refuse every value they cannot use, but a reply (never a
+        # traceback and a dropped connection) must be what any argument the checks missed gets.
+        raise ControlError("bad_args", f"{op}: arguments cannot be used ({type(error).__name__})") from None
     return Request(op, args, request_id)
 
 
@@ -199,15 +204,29 @@ def parse_pose(value: Any) -> str | tuple[float, ...]:
         raise ControlError(
             "bad_args", f"pose must have {POSE_LENGTH} numbers (thumb..little), got {len(value)}"
         )
-    pose = []
-    for i, item in enumerate(value):
-        if isinstance(item, bool) or not isinstance(item, int | float):
-            raise ControlError("bad_args", f"pose[{i}] must be a number, got {_json_type(item)}")
-        number = float(item)
-        if not math.isfinite(number) or not 0.0 <= number <= 1.0:
-            raise ControlError("bad_args", f"pose[{i}] = {_short(repr(item))} is outside [0, 1]")
-        pose.append(number)
-    return tuple(pose)
+    return tuple(float(number(item, f"pose[{i}]", 0.0, 1.0)) for i, item in enumerate(value))
+
+
+def number(value: Any, where: str, low: float, high: float, *, whole: bool = False) -> int | float:
+    """The one check every numeric control value goes through; `ControlError` ``bad_args`` otherwise.
+
+    A JSON number (not a boolean, string, array or object), finite, within [low, high] (and an integer when
+    ``whole``). The range is checked before any conversion: Python compares a 310-digit integer with a float
+    exactly, where ``float()`` of it would raise OverflowError.
+    """
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ControlError("bad_args", f"{where} must be a number, got {_json_type(value)}")
+    if isinstance(value, float) and (not math.isfinite(value) or (whole and not value.is_integer())):
+        kind = "a whole number" if whole and math.isfinite(value) else "finite"
+        raise ControlError("bad_args", f"{where} = {_short(repr(value))} must be {kind}")
+    if whole and not isinstance(value, int):
+        raise ControlError("bad_args", f"{where} must be a whole number, got {_short(repr(value))}")
+    if not low <= value <= high:
+        shown = (
+            _short(repr(value)) if not isinstance(value, int) or value.bit_length() < 64 else "a huge number"
+        )
+        raise ControlError("bad_args", f"{where} = {shown} is outside [{low:g}, {high:g}]")
+    return value
 
 
 def _parse_args(op: str, data: dict[str, Any]) -> dict[str, Any]:
@@ -221,21 +240,23 @@ def _parse_args(op: str, data: dict[str, Any]) -> dict[str, Any]:
             raise ControlError("bad_args", "override needs 'pose': a word or five numbers in [0, 1]")
         return {"pose": parse_pose(data["pose"])}
     if op == "history":
-        n = data.get("n", 10)
-        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= HISTORY_MAX:
-            raise ControlError("bad_args", f"history: n must be a whole number 1..{HISTORY_MAX}")
-        return {"n": n}
+        return {"n": int(number(data.get("n", 10), "history: n", 1, HISTORY_MAX, whole=True))}
     return {}
 
 
 def _parse_id(value: Any) -> str | int | None:
     if value is None:
         return None
-    if isinstance(value, str) and len(value) <= ID_MAX_CHARS:
+    if isinstance(value, str):
+        if len(value) > ID_MAX_CHARS:
+            raise ControlError("bad_args", f"id must be a string of at most {ID_MAX_CHARS} characters")
         return value
-    if isinstance(value, int) and not isinstance(value, bool) and abs(value) < 2**53:
-        return value
-    raise ControlError("bad_args", f"id must be a string of at most {ID_MAX_CHARS} characters or an integer")
+    if isinstance(value, int) and not isinstance(value, bool):
+        return int(number(value, "id", -(2**53) + 1, 2**53 - 1, whole=True))
+    raise ControlError(
+        "bad_args",
+        f"id must be a string of at most {ID_MAX_CHARS} characters or an integer, got {_json_type(value)}",
+    )
 
 
 def _refuse_constant(name: str) -> Any:
@@ -658,6 +679,7 @@ __all__ = [
     "RecordSource",
     "Request",
     "encode",
+    "number",
     "parse_pose",
     "parse_request",
     "peer_allowed",
