@@ -55,7 +55,8 @@ trigger:
 decision:
   # minimum confidence (top-1 probability) for a word to become a command, 0-1
   threshold: 0.7
-  # per-word thresholds replacing `threshold`, for example {zero: 0.8}
+  # per-word thresholds replacing `threshold`, for example {zero: 0.8} (quote on and off: {'off': 0.5});
+  # a word the model does not know is an error
   word_thresholds: {}
   # seconds after an accepted word during which other words are rejected (`off` always gets through)
   refractory_s: 1.0
@@ -108,7 +109,8 @@ hardware:
   driver: ltc2605
 
 actuator:
-  # the I2C bus of the DAC board (N of /dev/i2c-N) and its 7-bit address (0x41: CA0-CA2 floating)
+  # the I2C bus of the DAC board (N of /dev/i2c-N) and its 7-bit address (0x41: CA0-CA2 floating; one of
+  # the 27 the datasheet's Table 2 lists, 0x10-0x13 .. 0x70-0x72; never 0x73, the global address)
   i2c_bus: 1
   address: 0x41
   # shortest time between two DAC updates, s

@@ -92,16 +92,45 @@ def load_config(path: str | Path | None) -> Config:
     except OSError as error:
         raise ConfigError("", f"cannot read config file {p}: {error.strerror}") from error
     try:
+        _refuse_duplicate_keys(yaml.compose(text, Loader=yaml.SafeLoader), "", set())
         data = yaml.safe_load(text)
     except yaml.YAMLError as error:
         mark = getattr(error, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         raise ConfigError("", f"{p}: malformed YAML{where}: {getattr(error, 'problem', error)}") from error
+    except ConfigError as error:
+        raise ConfigError(error.key_path, f"{error.message} (in {p})", error.value) from error
     try:
         config = build(Config, data)
     except ConfigError as error:
         raise ConfigError(error.key_path, f"{error.message} (in {p})", error.value) from error
     return _resolve_paths(config, p.resolve().parent)
+
+
+def _refuse_duplicate_keys(node: yaml.Node | None, key_path: str, seen: set[int]) -> None:
+    """A key given twice in one mapping is an error (PyYAML would keep the last one silently).
+
+    Walks the composed node tree, so the error has the key path and both lines; ``seen`` stops an alias
+    that refers back to its own anchor from looping.
+    """
+    if node is None or id(node) in seen:
+        return
+    seen.add(id(node))
+    if isinstance(node, yaml.MappingNode):
+        first_line: dict[str, int] = {}
+        for key_node, value_node in node.value:
+            key = str(key_node.value) if isinstance(key_node, yaml.ScalarNode) else "(complex key)"
+            path = f"{key_path}.{key}" if key_path else key
+            line = key_node.start_mark.line + 1
+            if key in first_line and key != "<<":
+                raise ConfigError(
+                    path, f"duplicate key at line {line} (first at line {first_line[key]}); give it once", key
+                )
+            first_line.setdefault(key, line)
+            _refuse_duplicate_keys(value_node, path, seen)
+    elif isinstance(node, yaml.SequenceNode):
+        for index, item in enumerate(node.value):
+            _refuse_duplicate_keys(item, f"{key_path}[{index}]", seen)
 
 
 def _resolve_paths(config: Config, base: Path) -> Config:

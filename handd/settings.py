@@ -133,6 +133,14 @@ def _convert(hint: Any, value: Any, path: str, metadata: Mapping[str, Any]) -> A
             raise ConfigError(path, f"{value!r} is above the maximum {high}", value)
         return number
     if hint is str:
+        if isinstance(value, bool):
+            # YAML 1.1 reads a bare on/off/yes/no as a boolean: the words `on` and `off` need quotes.
+            raise ConfigError(
+                path,
+                f"must be a string, got {_show(value)}; YAML reads a bare on/off/yes/no as true/false, "
+                "so quote the word ('off')",
+                value,
+            )
         if not isinstance(value, str):
             raise ConfigError(path, f"must be a string, got {_show(value)}", value)
         return value

@@ -30,11 +30,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from handd.errors import I2CError
+from handd.errors import ConfigError, I2CError
 from handd.hand.ltc2605 import (
     ALL,
     CHANNELS,
     CODE_MAX,
+    DEVICE_ADDRESSES,
+    GLOBAL_ADDRESS,
     WRITE_INPUT,
     WRITE_INPUT_UPDATE_ALL,
     WRITE_UPDATE,
@@ -68,6 +70,28 @@ class ActuatorSettings:
     idle_wake_s: float = setting(
         0.25, "the loop wakes (and heartbeats) at least this often, s", min=0.01, max=10.0
     )
+
+    def check(self, key_path: str) -> None:
+        path = f"{key_path}.address" if key_path else "address"
+        shown = f"0x{self.address:02x} ({self.address})"
+        if self.address == GLOBAL_ADDRESS:
+            raise ConfigError(
+                path,
+                f"{shown} is the LTC2605 global address, which every LTC2605 on the bus answers; "
+                f"never a device address (use the one CA0-CA2 select: {_address_ranges()})",
+                self.address,
+            )
+        if self.address not in DEVICE_ADDRESSES:
+            raise ConfigError(
+                path,
+                f"{shown} is not an LTC2605 address; CA0-CA2 select one of {_address_ranges()} "
+                "(0x41: all three floating)",
+                self.address,
+            )
+
+
+def _address_ranges() -> str:
+    return ", ".join(f"0x{high}0-0x{high}{3 if high < 7 else 2}" for high in range(1, 8))
 
 
 class Actuator:

@@ -40,6 +40,13 @@ CODE_MAX = 65535
 BOARD_FULL_SCALE_MIN_V = 3.3
 BOARD_FULL_SCALE_MAX_V = 15.8
 BOARD_MAX_CURRENT_A = 3.0  # DESIGN.md: the power BJT stage drives up to 3 A per channel
+# Ceilings on the safety limits, so that no config can make a guard meaningless. 150 °C: nylon 6,6 TCP
+# muscles are run below about 150 °C (they soften and lose their training well before the ~260 °C melt).
+# 600 s: ten minutes of continuous drive; longer and the on-time limit no longer guards anything the
+# thermal model misses. 3600 s: an hour of forced rest is the most any actuator needs.
+LIMIT_C_CEILING = 150.0
+MAX_ON_S_CEILING = 600.0
+COOLDOWN_S_CEILING = 3600.0
 Emit = Callable[[dict[str, Any]], None]
 
 
@@ -67,10 +74,23 @@ class ChannelSettings:
     resistance_ohm: float = setting(24.0, "actuator electrical resistance, ohm", min=0.1, max=1000.0)
     thermal_resistance_k_per_w: float = setting(30.0, "steady-state K of rise per W", min=0.1, max=1000.0)
     time_constant_s: float = setting(15.0, "thermal time constant, s", min=0.1, max=3600.0)
-    limit_c: float = setting(110.0, "estimated temperature never to exceed, °C", min=-40.0, max=400.0)
+    limit_c: float = setting(
+        110.0,
+        "estimated temperature never to exceed, °C (at most 150: a TCP nylon muscle loses its trained twist "
+        "long before it melts, and a typo such as 1100 must not switch the guard off)",
+        min=-40.0,
+        max=LIMIT_C_CEILING,
+    )
     cutback_margin_c: float = setting(15.0, "drive is cut back over this band below limit_c, K", min=0.5)
-    max_on_s: float = setting(120.0, "maximum continuous drive before a forced relax, s", min=0.1)
-    cooldown_s: float = setting(30.0, "forced relax after max_on_s, s", min=0.0)
+    max_on_s: float = setting(
+        120.0,
+        "maximum continuous drive before a forced relax, s (at most 600)",
+        min=0.1,
+        max=MAX_ON_S_CEILING,
+    )
+    cooldown_s: float = setting(
+        30.0, "forced relax after max_on_s, s (at most 3600)", min=0.0, max=COOLDOWN_S_CEILING
+    )
 
     def check(self, key_path: str) -> None:
         prefix = f"{key_path}." if key_path else ""

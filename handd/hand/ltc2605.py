@@ -27,6 +27,11 @@ from handd.errors import I2CError
 
 DEFAULT_ADDRESS = 0x41
 GLOBAL_ADDRESS = 0x73
+# Datasheet Table 2 (Slave Address Map): CA2, CA1, CA0 each tied to GND, FLOAT or VCC select one of 27
+# addresses, A6-A4 = 1..7 with A3-A2 = 0 and A1-A0 = 0..3, except 0x73, the global address all parts answer.
+DEVICE_ADDRESSES: frozenset[int] = frozenset(
+    high << 4 | low for high in range(1, 8) for low in range(4) if high << 4 | low != GLOBAL_ADDRESS
+)
 CHANNELS = "ABCDEFGH"
 ALL = 0xF
 CODE_MAX = 0xFFFF

@@ -19,6 +19,7 @@ from types import MappingProxyType
 from typing import Literal
 
 from handd.errors import ConfigError
+from handd.listen.classifier import LABELS
 from handd.settings import setting
 
 RejectReason = Literal["no_scores", "invalid_scores", "unknown", "below_threshold", "margin", "refractory"]
@@ -30,7 +31,7 @@ class DecisionSettings:
 
     threshold: float = setting(0.7, "minimum top-1 probability to accept a word (0-1)", min=0.0, max=1.0)
     word_thresholds: Mapping[str, float] = setting(
-        doc="per-word thresholds that replace `threshold` for those words, e.g. {off: 0.5} (0-1)",
+        doc="per-word thresholds that replace `threshold` for those words, e.g. {'off': 0.5} (0-1)",
         default_factory=lambda: MappingProxyType({}),
         min=0.0,
         max=1.0,
@@ -48,6 +49,21 @@ class DecisionSettings:
 
     def check(self, key_path: str) -> None:
         prefix = f"{key_path}." if key_path else ""
+        words = [label for label in LABELS if label != self.unknown_label]
+        for word in self.word_thresholds:
+            if word not in LABELS:
+                raise ConfigError(
+                    f"{prefix}word_thresholds.{word}",
+                    f"{word!r} is not a word the model knows; words: {', '.join(words)}",
+                    word,
+                )
+        for word in self.safety_words:
+            if word not in LABELS:
+                raise ConfigError(
+                    f"{prefix}safety_words",
+                    f"{word!r} is not a word the model knows; words: {', '.join(words)}",
+                    list(self.safety_words),
+                )
         if self.unknown_label in self.word_thresholds:
             raise ConfigError(
                 f"{prefix}word_thresholds.{self.unknown_label}",
