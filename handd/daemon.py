@@ -271,9 +271,6 @@ def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> 
         emit({"event": "config_error", **error.context()})
         print(f"handd replay: {error}", file=sys.stderr)
         return EXIT_CONFIG
-    if not wav.is_file():
-        print(f"handd replay: {wav}: no such file", file=sys.stderr)
-        return EXIT_CONFIG
     config = dataclasses.replace(
         config,
         audio=dataclasses.replace(

@@ -48,6 +48,19 @@ def test_stream_resampler_matches_resample_poly_on_the_whole_signal(rate: int) -
     np.testing.assert_allclose(y, reference[: y.shape[0]], atol=1e-8)
 
 
+@pytest.mark.parametrize("rate", [4000, 8000, 11025, 22050, 44100, 48000, 96000, 192000])
+def test_stream_resampler_with_finish_is_resample_poly_bit_for_bit(rate: int) -> None:
+    x = np.random.default_rng(rate).standard_normal(rate + 123) * 3000
+    r = StreamResampler(rate)
+    sizes = [1, 997, 7, rate // 3]
+    out, i, k = [], 0, 0
+    while i < x.shape[0]:
+        out.append(r.process(x[i : i + sizes[k % len(sizes)]]))
+        i, k = i + sizes[k % len(sizes)], k + 1
+    out.append(r.finish())
+    np.testing.assert_array_equal(np.concatenate(out), resample_poly(x, r.up, r.down))
+
+
 @pytest.mark.parametrize("rate", [48000, 44100])
 def test_stream_resampler_is_chunk_invariant(rate: int) -> None:
     rng = np.random.default_rng(1)

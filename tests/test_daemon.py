@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import signal
 import socket
+import struct
 import subprocess
 import time
 from collections.abc import AsyncIterator
@@ -141,6 +143,26 @@ def test_replay_of_a_bad_wav_names_it(tmp_path: Path, content: bytes | None) -> 
     result = replay(wav)
     assert result.returncode == 2
     assert str(wav) in result.stderr
+
+
+@pytest.mark.parametrize("kind", ["directory", "fifo", "1 Hz"])
+def test_replay_of_a_hostile_wav_says_what_it_is_in_one_line(tmp_path: Path, kind: str) -> None:
+    wav = tmp_path / "hostile.wav"
+    if kind == "directory":
+        wav.mkdir()
+        words = "is a directory, not a regular file"
+    elif kind == "fifo":
+        os.mkfifo(wav)
+        words = "is a FIFO (named pipe), not a regular file"
+    else:  # 32 KB of samples under a header claiming 1 Hz: resampled, that was 6 GB
+        fields = (b"RIFF", 36 + 32_000, b"WAVE", b"fmt ", 16, 1, 1, 1, 2, 2, 16, b"data", 32_000)
+        header = struct.pack("<4sI4s4sIHHIIHH4sI", *fields)
+        wav.write_bytes(header + bytes(32_000))
+        words = "sample rate 1 Hz is outside 4-192 kHz"
+    result = replay(wav, timeout_s=60)
+    assert result.returncode == 2
+    assert result.stderr == f"handd replay: {wav}: {words}\n"
+    assert "dac" not in result.stdout  # refused before the simulated board is touched
 
 
 def _run_until(

@@ -20,7 +20,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import threading
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass
 from math import gcd
 from pathlib import Path
@@ -115,7 +115,10 @@ class StreamResampler:
     same alignment: output ``m`` is ``sum_k h[k] * xu[m * down + half_len - k]`` over the zero-stuffed input
     ``xu``. Input before the stream start counts as zeros; an output is produced once all the input it
     needs has arrived, so the stream lags by ``half_len / up`` input samples (0.6 ms for 48 kHz).
-    Because the state is the input history itself, any chunking gives the same output.
+    Each block is filtered with `scipy.signal.upfirdn` (what resample_poly itself calls) over the input
+    history it needs, starting at an input index whose zero-stuffed position lines up with the output
+    phase, so every output is the same sum of the same products as on the whole signal: any chunking
+    gives the same output, and `finish` gives the tail resample_poly has.
     """
 
     def __init__(self, rate_in: int, rate_out: int = SAMPLE_RATE) -> None:
@@ -125,54 +128,67 @@ class StreamResampler:
         self.up = rate_out // common
         self.down = rate_in // common
         self.passthrough = self.up == self.down
-        if self.passthrough:
-            self._bank: Float64Array = np.ones((1, 1))
-            self._half_len = 0
-        else:
+        self._half_len = 0
+        self._h: Float64Array = np.ones(1)
+        if not self.passthrough:
             from scipy.signal import firwin
 
             max_rate = max(self.up, self.down)
             self._half_len = 10 * max_rate
-            h = firwin(2 * self._half_len + 1, 1.0 / max_rate, window=("kaiser", 5.0)) * self.up
-            taps_per_phase = -(-h.shape[0] // self.up)
-            padded = np.zeros(taps_per_phase * self.up)
-            padded[: h.shape[0]] = h
-            # bank[phase, l] = h[phase + l * up]: the taps that meet input samples for that output phase.
-            self._bank = padded.reshape(taps_per_phase, self.up).T.copy()
-        self._taps = self._bank.shape[1]
-        self._history: Float64Array = np.zeros(self._taps - 1)
-        self._history_start = -(self._taps - 1)  # absolute input index of _history[0]
+            self._h = firwin(2 * self._half_len + 1, 1.0 / max_rate, window=("kaiser", 5.0)) * self.up
+        # A segment must start at an input index s with s * up = half_len (mod down), so that upfirdn's
+        # output grid (every down-th zero-stuffed position from the segment start) hits ours.
+        self._phase_start = (self._half_len * pow(self.up, -1, self.down)) % self.down if self.down > 1 else 0
+        self._history: Float64Array = np.zeros(0)
+        self._history_start = 0  # absolute input index of _history[0]
         self._inputs = 0  # input samples received
         self._outputs = 0  # output samples produced
 
     def process(self, block: npt.NDArray[Any]) -> Float64Array:
         """Resample the next ``block`` of input; returns every output sample now computable."""
         x = np.asarray(block, dtype=np.float64)
+        self._inputs += x.shape[0]
         if self.passthrough:
-            self._inputs += x.shape[0]
             self._outputs += x.shape[0]
             return x.copy()
-        self._inputs += x.shape[0]
-        buffer = np.concatenate((self._history, x))
+        buffer = np.concatenate((self._history, x)) if self._history.shape[0] else x
         # Output m needs input up to index (m * down + half_len) // up.
         last_output = (self._inputs * self.up - 1 - self._half_len) // self.down
-        m = np.arange(self._outputs, last_output + 1)
-        if m.shape[0] == 0:
-            self._trim(buffer)
+        count = last_output + 1 - self._outputs
+        if count <= 0:
+            self._keep(buffer)
             return np.zeros(0)
-        t = m * self.down + self._half_len
-        newest = t // self.up - self._history_start  # position in buffer of x[t // up]
-        phase = t % self.up
-        offsets = newest[:, None] - np.arange(self._taps)[None, :]
-        y = np.einsum("ml,ml->m", self._bank[phase], buffer[offsets])
-        self._outputs = int(last_output) + 1
-        self._trim(buffer)
+        from scipy.signal import upfirdn
+
+        t0 = self._outputs * self.down + self._half_len
+        start = self._segment_start(self._outputs)
+        if start < self._history_start:  # only before the stream start: those inputs are zeros
+            buffer = np.concatenate((np.zeros(self._history_start - start), buffer))
+            self._history_start = start
+        segment = buffer[start - self._history_start :]
+        first = (t0 - start * self.up) // self.down
+        y = upfirdn(self._h, segment, self.up, self.down)[first : first + count]
+        self._outputs += count
+        self._keep(buffer)
         return np.asarray(y, dtype=np.float64)
 
-    def _trim(self, buffer: Float64Array) -> None:
-        # Keep the input the next output still needs: from x[t_next // up - taps + 1].
-        t_next = self._outputs * self.down + self._half_len
-        keep_from = min(t_next // self.up - self._taps + 1, self._inputs)
+    def finish(self) -> Float64Array:
+        """The outputs still owed at the end of the stream, as if zeros followed it (what resample_poly does):
+        after `finish` the stream has produced ``ceil(inputs * up / down)`` samples in all."""
+        total = -(-self._inputs * self.up // self.down)
+        if self.passthrough or self._outputs >= total:
+            return np.zeros(0)
+        tail = self.process(np.zeros(self._half_len // self.up + 2))
+        return tail[: max(0, tail.shape[0] - (self._outputs - total))]
+
+    def _segment_start(self, output: int) -> int:
+        # The earliest input output `output` uses is (t - len(h) + 1) / up; step back to the aligned index.
+        need = (output * self.down + self._half_len - (self._h.shape[0] - 1)) // self.up
+        return int(need - (need - self._phase_start) % self.down)
+
+    def _keep(self, buffer: Float64Array) -> None:
+        # Keep the input the next output still needs, from its aligned segment start.
+        keep_from = min(self._segment_start(self._outputs), self._inputs)
         cut = keep_from - self._history_start
         if cut > 0:
             self._history = buffer[cut:].copy()
@@ -203,6 +219,14 @@ class Rechunker:
         self._pending_len = rest.shape[0]
         return [_to_int16(joined[i : i + n]) for i in range(0, full, n)]
 
+    def rest(self) -> list[Int16Array]:
+        """The leftover shorter than a chunk (the end of a stream), if any; the rechunker is empty after."""
+        if not self._pending_len:
+            return []
+        joined = np.concatenate(self._pending)
+        self._pending, self._pending_len = [], 0
+        return [_to_int16(joined)]
+
 
 def _to_int16(samples: Float64Array) -> Int16Array:
     return np.clip(np.round(samples), -32768, 32767).astype(np.int16)
@@ -221,7 +245,12 @@ def mix_to_mono(interleaved: Int16Array, channels: int) -> Float64Array:
 
 
 class WavSource:
-    """A recording as an `AudioSource`: read whole at construction (errors name the file)."""
+    """A recording as an `AudioSource`, streamed from the file a block at a time.
+
+    The file is opened and fully checked at construction (errors name it; see `wavfile.WavReader`); the
+    samples are read, mixed down and resampled block by block (`StreamResampler`, stateful, so the chunks
+    are the ones resampling the whole file would give), so memory does not grow with the recording's length.
+    """
 
     def __init__(
         self,
@@ -233,7 +262,8 @@ class WavSource:
         if chunk_samples <= 0:
             raise ValueError(f"chunk_samples must be positive, got {chunk_samples}")
         self.path = Path(path)
-        self.samples: Int16Array = _to_int16(wavfile.read(path))
+        self._reader = wavfile.WavReader(path)
+        self.rate = self._reader.rate
         self.loop = loop
         self.realtime = realtime
         self.chunk_samples = chunk_samples
@@ -244,30 +274,49 @@ class WavSource:
         return 0
 
     @property
+    def samples_per_pass(self) -> int:
+        """Samples at 16 kHz one pass over the file yields (what resampling the whole file gives)."""
+        return -(-self._reader.frames * SAMPLE_RATE // self.rate)
+
+    @property
     def duration_s(self) -> float:
-        return float(self.samples.shape[0] / SAMPLE_RATE)
+        return float(self.samples_per_pass / SAMPLE_RATE)
 
     def close(self) -> None:
         self._closed = True
+        self._reader.close()
+
+    def _one_pass(self) -> Iterator[Int16Array]:
+        # Blocks of a quarter second: the file reads are small enough to stay on the event loop (page cache,
+        # well under a millisecond each), which keeps a replay deterministic, and the resampler's work
+        # arrays stay a few MB whatever the rate.
+        resampler = StreamResampler(self.rate, SAMPLE_RATE)
+        rechunker = Rechunker(self.chunk_samples)
+        for block in self._reader.blocks(max(self.rate // 4, 1)):
+            yield from rechunker.push(resampler.process(block))
+        yield from rechunker.push(resampler.finish())
+        yield from rechunker.rest()
 
     async def frames(self) -> AsyncIterator[Int16Array]:
         loop = asyncio.get_running_loop()
         started = loop.time()
         yielded = 0
-        n = self.chunk_samples
         while not self._closed:
-            for start in range(0, self.samples.shape[0], n):
+            for chunk in self._one_pass():
                 if self._closed:
                     return
-                chunk = self.samples[start : start + n]
                 if self.realtime:
                     # Pace on the stream clock (no drift): a chunk is due when its last sample was "heard".
                     delay = started + (yielded + chunk.shape[0]) / SAMPLE_RATE - loop.time()
                     await asyncio.sleep(max(0.0, delay))
                 else:
                     await asyncio.sleep(0)  # let the rest of the pipeline run between chunks
+                if self._closed:
+                    return
                 yielded += chunk.shape[0]
-                yield chunk.copy()
+                yield chunk
+                if self._closed:  # closed while the consumer had the chunk: read no further
+                    return
             if not self.loop:
                 return
 
