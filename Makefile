@@ -4,7 +4,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.setup-done
 BENCH_STAMP := $(VENV)/.bench-done
 
-.PHONY: setup demo test lint check format bench report model install uninstall clean
+.PHONY: setup demo test lint check format bench report model install uninstall clean faults soak
 
 setup: $(STAMP)
 
@@ -33,6 +33,17 @@ check: lint test
 format: $(STAMP)
 	$(BIN)/ruff format handd tests bench scripts
 	$(BIN)/ruff check --fix handd tests bench scripts
+
+# The fault campaign of issue 13 (docs/RELIABILITY.md): every probe, a table, bench/results/faults.json.
+# SOAK_HOURS of replayed speech and noise end it (0.05 h here; `make soak` runs the 24-hour one).
+FLOOD_S ?= 10
+SOAK_HOURS ?= 0.05
+faults: $(STAMP)
+	$(BIN)/python -m bench.faults --flood-s $(FLOOD_S) --soak-hours $(SOAK_HOURS)
+
+HOURS ?= 24
+soak: $(STAMP)
+	nice -n 10 $(BIN)/python -m bench.soak --hours $(HOURS) --out bench/results/soak-$(HOURS)h.json
 
 bench: $(BENCH_STAMP)
 	$(BIN)/python -m bench.run
