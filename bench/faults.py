@@ -254,15 +254,22 @@ def control_values(sock: Path) -> list[Probe]:
     with connect(sock) as client:
         reader = client.makefile("rb")
         for name, line in lines.items():
-            client.sendall(line.encode() + b"\n")
-            raw = reader.readline()
+            try:
+                client.sendall(line.encode() + b"\n")
+                raw = reader.readline()
+            except OSError as error:
+                raw = b""
+                observed.append(f"{name}: {type(error).__name__}")
             reply = json.loads(raw) if raw else {"error": "connection closed"}
             good = reply.get("ok") is False and reply.get("error") in ("bad_args", "bad_json")
             ok = ok and good
             if not good:
                 observed.append(f"{name}: {reply.get('error')}")
-        client.sendall(b'{"op": "ping"}\n')
-        alive = json.loads(reader.readline() or b"{}").get("pong") is True
+        try:
+            client.sendall(b'{"op": "ping"}\n')
+            alive = json.loads(reader.readline() or b"{}").get("pong") is True
+        except OSError:
+            alive = False
     after = ask(sock, {"op": "status"})["status"]["pose"]
     ok = ok and alive and before == after
     text = (
@@ -651,12 +658,21 @@ def broken_logs(folder: Path) -> list[Probe]:
 # -- in-process probes: the daemon's own Pipeline with a hostile source or bus -----------------------------
 
 
-def _pipeline(config_path: Path, source: Any, bus: Any, emit: Any, sock: Path | None, clock: Any) -> Any:
+def _pipeline(
+    config_path: Path, source: Any, bus: Any, emit: Any, sock: Path | None, clock: Any, live: bool = False
+) -> Any:
+    """The daemon's Pipeline as `handd run` builds it (``live``: the guards on the monotonic clock, where the
+    Pipeline has that mode)."""
+    import dataclasses
+
     from handd.config import load_config
     from handd.daemon import Pipeline
     from handd.ops.notify import Notifier
 
-    return Pipeline(load_config(config_path), source, bus, emit, Notifier.disabled(), sock, clock=clock)
+    extra = {"live": True} if live and "live" in {f.name for f in dataclasses.fields(Pipeline)} else {}
+    return Pipeline(
+        load_config(config_path), source, bus, emit, Notifier.disabled(), sock, clock=clock, **extra
+    )
 
 
 class _StallingSource:
@@ -709,7 +725,7 @@ def mic_stall(folder: Path) -> list[Probe]:
     trace: list[tuple[float, list[int]]] = []
 
     async def main() -> int:
-        pipeline = _pipeline(config, source, bus, emit, sock, clock)
+        pipeline = _pipeline(config, source, bus, emit, sock, clock, live=True)
         task = asyncio.create_task(pipeline.run(), name="daemon")
         await asyncio.to_thread(wait_until, sock.exists, 60)
         await asyncio.sleep(0.5)
@@ -828,10 +844,13 @@ def bus_failure(folder: Path) -> list[Probe]:
 # ----------------------------------------------------------------------------------------------- the run
 
 
-def run(flood_s: float, soak_hours: float, work: Path, progress: bool = True) -> list[Probe]:
+def run(flood_s: float, soak_hours: float, work: Path, progress: bool = True, only: str = "") -> list[Probe]:
+    """Every probe (``only``: those whose step name contains it), in an order that shares one daemon."""
     results: list[Probe] = []
 
     def step(name: str, fn: Callable[[], list[Probe]]) -> None:
+        if only and only not in name:
+            return
         started = time.monotonic()
         try:
             found = fn()
@@ -848,10 +867,13 @@ def run(flood_s: float, soak_hours: float, work: Path, progress: bool = True) ->
 
     folder = Path(tempfile.mkdtemp(prefix="hf", dir="/tmp"))  # short: Unix socket paths max 107 bytes
     folder.chmod(0o755)
+    shared = not only or any(only in name for name in ("control values", "two daemons", "control flood"))
     try:
-        daemon = Daemon(live_config(folder), folder / "c.sock")
+        daemon = Daemon(live_config(folder), folder / "c.sock") if shared else None
         try:
-            if not daemon.wait_ready():
+            if daemon is None:
+                pass
+            elif not daemon.wait_ready():
                 daemon.stop()
                 results.append(
                     Probe("daemon starts", "ready", f"did not start: {daemon.stderr[-200:]}", False)
@@ -861,16 +883,16 @@ def run(flood_s: float, soak_hours: float, work: Path, progress: bool = True) ->
                 step("two daemons", lambda: two_daemons(folder, daemon))
                 step("control flood", lambda: control_flood(daemon, flood_s))
         finally:
-            code = daemon.stop()
-            final = dac_codes(daemon.records())
-            results.append(
-                Probe(
+            if daemon is not None:
+                code = daemon.stop()
+                final = dac_codes(daemon.records())
+                sigterm = Probe(
                     "SIGTERM after the campaign",
                     "exit 0, every channel relaxed",
                     f"exit {code}, codes {sorted(final.items())}",
                     code == 0 and len(final) == 8 and set(final.values()) == {0},
                 )
-            )
+                results.append(sigterm)
         step("mic stall", lambda: mic_stall(folder))
         step("bus failure", lambda: bus_failure(folder))
         step("broken logs", lambda: broken_logs(folder))
@@ -879,7 +901,7 @@ def run(flood_s: float, soak_hours: float, work: Path, progress: bool = True) ->
         step("missing model", lambda: missing_model(folder))
     finally:
         shutil.rmtree(folder, ignore_errors=True)
-    if soak_hours > 0:
+    if soak_hours > 0 and (not only or only in "soak"):
 
         def soaked() -> list[Probe]:
             result = soak.soak(soak_hours, work, progress=progress)
@@ -919,9 +941,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--soak-hours", type=float, default=0.05, help="hours of soak audio (0: none)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/handd-faults"), help="for the soak WAV")
     parser.add_argument("--out", type=Path, default=common.RESULTS / "faults.json")
+    parser.add_argument("--only", default="", help="only the probes whose step name contains this")
     args = parser.parse_args(argv)
     started = time.monotonic()
-    results = run(args.flood_s, args.soak_hours, args.work)
+    results = run(args.flood_s, args.soak_hours, args.work, only=args.only)
     text = table(results)
     print(text)
     common.write_json(

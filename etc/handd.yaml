@@ -122,6 +122,9 @@ actuator:
   fault_after_failures: 5
   # time allowed to relax every channel at shutdown, s
   relax_deadline_s: 1.0
+  # while a finger is held and nothing changes, a no-op is written this often so that a bus that dies under
+  # a held pose is found (and the hand faulted) within seconds, not at the next change; 0: never, s
+  keepalive_s: 1.0
 
 control:
   # the handctl socket (systemd's RuntimeDirectory=handd makes /run/handd)

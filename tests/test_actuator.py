@@ -7,6 +7,7 @@ import asyncio
 import threading
 import time
 from collections.abc import Awaitable, Callable
+from dataclasses import replace
 from typing import Any, TypeVar
 
 import pytest
@@ -358,3 +359,50 @@ def test_a_batch_broken_half_way_never_latches_its_stale_half_later() -> None:
         await cancel(task)
 
     asyncio.run(guarded(main()))
+
+
+def test_a_bus_that_dies_under_a_held_pose_is_found_by_the_keepalive() -> None:
+    # Before the keep-alive nothing was written while the pose held, so a dead bus went unnoticed until the
+    # next change (up to max_on_s later): no fault, the fingers driven, handctl status saying all is well.
+    rig = Rig()
+
+    async def body(task: asyncio.Task[None]) -> None:
+        act = rig.actuator
+        act.submit((40000, 40000))
+        assert await act.flush()
+        for step in range(1, 7):  # 1.5 s of a held pose on a live bus: a no-op, and nothing else changes
+            rig.clock.t = step * 0.25
+            act.submit((40000, 40000))
+            await asyncio.sleep(0.005)
+        assert [c for c in rig.commands() if c[0] == 0xF] and act.keepalives >= 1
+        assert rig.dac.outputs == [40000, 40000] + [0] * 6
+        rig.dac.kill()  # the pose holds; nothing new is submitted
+        for step in range(7, 200):
+            rig.clock.t = step * 0.25  # the injected clock runs on; keepalive_s is 1 s
+            act.submit((40000, 40000))
+            await asyncio.sleep(0.005)
+            if rig.faults:
+                break
+        assert rig.faults == 1 and act.faulted
+        assert rig.events("i2c_fault")
+        rig.dac.revive()
+        while act.faulted:
+            await asyncio.sleep(0.005)
+        assert rig.dac.outputs == [0] * 8
+
+    running(rig, body)
+
+
+def test_no_keepalive_while_relaxed_or_when_off() -> None:
+    for settings, pose in ((FAST, (0,)), (replace(FAST, keepalive_s=0.0), (40000,))):
+        rig = Rig(settings)
+
+        async def body(task: asyncio.Task[None], rig: Rig = rig, pose: tuple[int, ...] = pose) -> None:
+            for step in range(12):
+                rig.clock.t = step * 0.5
+                rig.actuator.submit(pose)
+                assert await rig.actuator.flush()
+                await asyncio.sleep(0.002)
+
+        running(rig, body)
+        assert not [c for c in rig.commands() if c[0] == 0xF]

@@ -12,6 +12,10 @@
   exponential backoff (wall time: it waits for hardware). After ``fault_after_failures`` consecutive failures
   `on_fault()` is called once and the actuator only tries to write the relaxed codes; the first that goes
   through ends the fault (`on_recover()`), and codes submitted during the fault are dropped, never replayed.
+- While a finger is driven and nothing changes, a no-op word (command 0xF) is written every
+  ``keepalive_s``: without it a bus that dies under a held pose would go unnoticed (nothing is written on
+  an unchanged pose) until the next change, up to ``max_on_s`` later. The no-op changes no register, and a
+  failed one counts towards the fault like any write.
 - `heartbeat()` is called every loop iteration, at least every ``idle_wake_s``; a loop stuck in a write stops
   calling it, which is what the systemd watchdog is for.
 - `start()` relaxes every channel before anything else; the `finally` of `run()` and `relax_and_close()`
@@ -37,6 +41,7 @@ from handd.hand.ltc2605 import (
     CODE_MAX,
     DEVICE_ADDRESSES,
     GLOBAL_ADDRESS,
+    NO_OP,
     WRITE_INPUT,
     WRITE_INPUT_UPDATE_ALL,
     WRITE_UPDATE,
@@ -47,6 +52,7 @@ from handd.settings import setting
 
 Emit = Callable[[dict[str, Any]], None]
 RELAX_ALL = frame(WRITE_UPDATE, ALL, 0)
+KEEPALIVE = frame(NO_OP, 0, 0)
 ZEROS: tuple[int, ...] = (0,) * len(CHANNELS)
 
 
@@ -69,6 +75,13 @@ class ActuatorSettings:
     )
     idle_wake_s: float = setting(
         0.25, "the loop wakes (and heartbeats) at least this often, s", min=0.01, max=10.0
+    )
+    keepalive_s: float = setting(
+        1.0,
+        "while a finger is driven and nothing changes, a no-op is written this often, so that a dead bus "
+        "under a held pose is found (0: never), s",
+        min=0.0,
+        max=60.0,
     )
 
     def check(self, key_path: str) -> None:
@@ -121,6 +134,7 @@ class Actuator:
         self._submitted = 0
         self._handled = 0  # submissions the loop has dealt with (written, or held back by the rate limit)
         self._last_update_t: float | None = None
+        self._last_write_t: float | None = None  # the last write that went through, keep-alives included
         self._retry_at = 0.0  # loop time before which no write is tried (backoff)
         self._wake = asyncio.Event()
         self._progress = asyncio.Event()
@@ -138,6 +152,8 @@ class Actuator:
         """Batches written (one per change of the outputs)."""
         self.i2c_errors = 0
         self.consecutive_failures = 0
+        self.keepalives = 0
+        """No-op words written under a held pose (see the module docstring)."""
 
     # the producer side
     def submit(self, codes: Sequence[int]) -> None:
@@ -178,6 +194,7 @@ class Actuator:
             "writes": self.writes,
             "updates": self.updates,
             "i2c_errors": self.i2c_errors,
+            "keepalives": self.keepalives,
             "consecutive_failures": self.consecutive_failures,
             "faulted": self.faulted,
             "closed": self._closed,
@@ -285,10 +302,11 @@ class Actuator:
             return  # backing off; the loop wakes when it is over
         target = ZEROS if self.faulted else self._pending
         changed = [n for n in range(len(CHANNELS)) if self._written[n] != target[n]]
+        now = self._clock()
         if not changed:
             self._handled = seen
+            await self._keepalive(now)
             return
-        now = self._clock()
         if (
             not self.faulted
             and self._last_update_t is not None
@@ -305,6 +323,23 @@ class Actuator:
             return
         self._succeeded(target, changed)
         self._handled = seen
+
+    async def _keepalive(self, now: float) -> None:
+        every = self.settings.keepalive_s
+        idle_s = now - (self._last_write_t if self._last_write_t is not None else now)
+        if self.faulted or not every or idle_s < every or not any(self._written):
+            return
+        try:
+            await self._write([KEEPALIVE], relax=False)
+        except _Dropped:
+            return
+        except I2CError as error:
+            self._failed(error, [])
+            return
+        self._last_write_t = now
+        self.keepalives += 1
+        self.consecutive_failures = 0
+        self._retry_at = 0.0
 
     # writes and their bookkeeping
     async def _write(self, frames: list[bytes], relax: bool) -> None:
@@ -327,7 +362,7 @@ class Actuator:
     def _succeeded(self, codes: Sequence[int], changed: list[int]) -> None:
         for n in changed:
             self._written[n] = codes[n]
-        self._last_update_t = self._clock()
+        self._last_update_t = self._last_write_t = self._clock()
         self.updates += 1
         if self.faulted:
             self.faulted = False
