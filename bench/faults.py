@@ -661,15 +661,15 @@ def broken_logs(folder: Path) -> list[Probe]:
 def _pipeline(
     config_path: Path, source: Any, bus: Any, emit: Any, sock: Path | None, clock: Any, live: bool = False
 ) -> Any:
-    """The daemon's Pipeline as `handd run` builds it (``live``: the guards on the monotonic clock, where the
-    Pipeline has that mode)."""
+    """The daemon's Pipeline as `handd run` builds it; ``live``: the guards on the monotonic clock (as `handd
+    run`), or on audio time (as `handd replay`), where the Pipeline has that choice."""
     import dataclasses
 
     from handd.config import load_config
     from handd.daemon import Pipeline
     from handd.ops.notify import Notifier
 
-    extra = {"live": True} if live and "live" in {f.name for f in dataclasses.fields(Pipeline)} else {}
+    extra = {"live": live} if "live" in {f.name for f in dataclasses.fields(Pipeline)} else {}
     return Pipeline(
         load_config(config_path), source, bus, emit, Notifier.disabled(), sock, clock=clock, **extra
     )
