@@ -372,7 +372,7 @@ def control_flood(daemon: Daemon, seconds: float) -> list[Probe]:
     for _ in range(16):  # idle sockets that never send anything
         with contextlib.suppress(OSError):
             held.append(connect(sock))
-    latencies, refusals = [], []
+    latencies, refusals, raw = [], [], []
     while flooder.is_alive() and time.monotonic() - started < seconds + 30:
         t = time.perf_counter()
         status = handctl(sock, "status", "--json")
@@ -381,7 +381,17 @@ def control_flood(daemon: Daemon, seconds: float) -> list[Probe]:
             latencies.append(took)
         else:
             refusals.append(status.stderr.strip()[:80])
-        time.sleep(0.5)
+        # The daemon's own answer time, without handctl's interpreter start-up (a second under this load).
+        t = time.perf_counter()
+        try:
+            answered = ask(sock, {"op": "status"}).get("ok") is True
+        except (OSError, ValueError):
+            answered = False
+        if answered:
+            raw.append(time.perf_counter() - t)
+        else:
+            refusals.append("raw status request not answered")
+        time.sleep(0.3)
     flooder.join(timeout=30)
     flood_s = time.monotonic() - started
     rss_after = rss_mb(daemon.process.pid)
@@ -403,6 +413,8 @@ def control_flood(daemon: Daemon, seconds: float) -> list[Probe]:
         "handctl_status_refused": len(refusals),
         "handctl_status_max_s": round(max(latencies), 3) if latencies else None,
         "handctl_status_median_s": round(float(np.median(latencies)), 3) if latencies else None,
+        "socket_status_max_s": round(max(raw), 3) if raw else None,
+        "socket_status_median_s": round(float(np.median(raw)), 3) if raw else None,
         "rss_before_mb": round(rss_before or 0, 1),
         "rss_after_mb": round(rss_after or 0, 1),
         "records_during_flood": len(during),
@@ -421,14 +433,20 @@ def control_flood(daemon: Daemon, seconds: float) -> list[Probe]:
         )
     )
     max_s = figures["handctl_status_max_s"]
+    raw_max = figures["socket_status_max_s"]
     results.append(
         Probe(
-            "handctl status during the flood",
-            "every call answered, slowest < 2 s",
-            f"{len(latencies)} answered, {len(refusals)} refused"
+            "status during the flood (handctl, and a bare socket request)",
+            "every call answered; the daemon answers a status request within 1 s, handctl within 5 s",
+            f"{len(latencies)} handctl + {len(raw)} socket answered, {len(refusals)} refused"
             + (f" ({refusals[0]})" if refusals else "")
-            + (f", slowest {max_s} s, median {figures['handctl_status_median_s']} s" if latencies else ""),
-            not refusals and bool(latencies) and (max_s or 99) < 2.0,
+            + (
+                f"; handctl slowest {max_s} s (median {figures['handctl_status_median_s']} s), "
+                f"socket slowest {raw_max} s (median {figures['socket_status_median_s']} s)"
+                if latencies and raw
+                else ""
+            ),
+            not refusals and bool(latencies) and bool(raw) and (max_s or 99) < 5.0 and (raw_max or 99) < 1.0,
         )
     )
     growth = (rss_after or 0) - (rss_before or 0)
