@@ -721,25 +721,29 @@ class _StallingSource:
         self._closed.set()
 
 
-def mic_stall(folder: Path) -> list[Probe]:
-    """Item 2: a microphone that stops mid-pose; the guards and a fault must follow the wall clock."""
+def _stall_run(
+    folder: Path, max_on_s: float, stall_s: float | None
+) -> tuple[list[tuple[float, list[int]]], list[dict[str, Any]], float, int]:
+    """Quiet audio in real time for 3 s with an override from 1 s, then no audio at all for 9 s: the board's
+    outputs every 0.1 s of wall time, the records, when the audio stopped, and the exit code."""
     from handd.daemon import AudioClock
     from handd.hand.ltc2605 import FakeLTC2605
     from handd.logs import Emitter
 
     fingers = ("thumb", "index", "middle", "ring", "little")
     channels = [
-        {"name": n, "finger": f, "max_on_s": 3.0, "cooldown_s": 5.0}
+        {"name": n, "finger": f, "max_on_s": max_on_s, "cooldown_s": 5.0}
         for n, f in zip(FINGERS, fingers, strict=True)
     ]
-    config = live_config(folder, controller={"channels": channels})
+    audio = {"stall_s": stall_s} if stall_s is not None else {}
+    config = live_config(folder, controller={"channels": channels}, audio=audio)
     seen: list[dict[str, Any]] = []
     emit = Emitter(log=False)
     emit.add_listener(seen.append)
     clock = AudioClock()
     bus = FakeLTC2605(clock=clock.now, emit=emit)
     source = _StallingSource(feed_s=3.0)
-    sock = folder / "stall.sock"
+    sock = folder / f"stall{len(list(folder.glob('stall*.sock')))}.sock"
     trace: list[tuple[float, list[int]]] = []
 
     async def main() -> int:
@@ -756,35 +760,57 @@ def mic_stall(folder: Path) -> list[Probe]:
         return int(await asyncio.wait_for(task, 30))
 
     code = asyncio.run(main())
-    stalled = source.stalled_at or time.monotonic()
-    driven_before = any(all(c > 0 for c in codes) for t, codes in trace if t < stalled)
+    return trace, seen, source.stalled_at or time.monotonic(), code
+
+
+def _longest_drive_s(trace: list[tuple[float, list[int]]]) -> float:
+    longest, since = 0.0, None
+    for t, codes in trace:
+        if any(codes) and since is None:
+            since = t
+        elif not any(codes) and since is not None:
+            longest, since = max(longest, t - since), None
+    if since is not None:
+        longest = max(longest, trace[-1][0] - since)
+    return longest
+
+
+def mic_stall(folder: Path) -> list[Probe]:
+    """Item 2: a microphone that stops mid-pose. (1) The stall itself relaxes the hand and faults it within
+    audio.stall_s; (2) with a stall_s longer than max_on_s, the on-time limit still acts on the wall clock."""
+    results = []
+    trace, seen, stalled, code = _stall_run(folder, max_on_s=30.0, stall_s=None)
+    driven = any(all(c > 0 for c in codes) for t, codes in trace if t < stalled)
     relaxed_at = next((t for t, codes in trace if t > stalled and not any(codes)), None)
     relax_s = round(relaxed_at - stalled, 2) if relaxed_at else None
-    longest_on_s = 0.0
-    on_since: float | None = None
-    for t, codes in trace:
-        if any(codes) and on_since is None:
-            on_since = t
-        elif not any(codes) and on_since is not None:
-            longest_on_s, on_since = max(longest_on_s, t - on_since), None
-    if on_since is not None:
-        longest_on_s = max(longest_on_s, trace[-1][0] - on_since)
     faults = [r for r in seen if r.get("event") == "fault"]
-    passed = driven_before and relax_s is not None and relax_s <= 3.5 and bool(faults) and code == 0
     if relax_s is not None:
         observed = f"relaxed {relax_s} s after the last audio"
     else:
         observed = f"still driven {trace[-1][0] - stalled:.1f} s after the last audio (codes {trace[-1][1]})"
-    observed += f", longest drive {longest_on_s:.1f} s (max_on_s 3), {len(faults)} fault records, exit {code}"
-    return [
+    observed += f", {len(faults)} fault records ({faults[0].get('why', '') if faults else ''}), exit {code}"
+    results.append(
         Probe(
             "microphone stalls mid-pose (no audio at all)",
-            "relaxed and fault within audio.stall_s (2 s) + 1 s; no drive past max_on_s on the wall clock",
-            observed if driven_before else "the override never drove the fingers",
-            passed,
-            {"relax_after_stall_s": relax_s, "longest_drive_s": round(longest_on_s, 1)},
+            "relaxed, and a fault, within audio.stall_s (2 s) + 1 s of the last audio",
+            observed if driven else "the override never drove the fingers",
+            driven and relax_s is not None and relax_s <= 3.0 and bool(faults) and code == 0,
+            {"relax_after_stall_s": relax_s},
         )
-    ]
+    )
+    trace, seen, stalled, code = _stall_run(folder, max_on_s=3.0, stall_s=8.0)
+    longest = _longest_drive_s(trace)
+    limits = [r for r in seen if r.get("event") == "ontime_limit"]
+    results.append(
+        Probe(
+            "on-time limit while the microphone is silent (max_on_s 3, stall_s 8)",
+            "no finger driven past max_on_s + 0.5 s of wall time; an ontime_limit record",
+            f"longest drive {longest:.1f} s, {len(limits)} ontime_limit records, exit {code}",
+            0.0 < longest <= 3.5 and bool(limits) and code == 0,
+            {"longest_drive_s": round(longest, 2)},
+        )
+    )
+    return results
 
 
 def bus_failure(folder: Path) -> list[Probe]:
