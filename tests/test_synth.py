@@ -43,7 +43,10 @@ def test_an_unknown_word_is_labelled_unknown(tmp_path: Path) -> None:
     assert clip.label == "unknown" and clip.word == "forty"
 
 
-def test_plan_is_deterministic_and_follows_the_seed(tmp_path: Path) -> None:
+def test_plan_is_deterministic_and_follows_the_seed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The plan is pure given the engines found: fix them, so the test runs (and means the same) whether or
+    # not any synthesizer is installed here.
+    monkeypatch.setattr(synth, "available_engines", lambda: ["espeak", "flite", "festival", "piper"])
     settings = synth.SynthSettings(per_command=20, per_unknown=3)
     first = synth.plan(tmp_path, settings, ["zero", "hero"])
     again = synth.plan(tmp_path, settings, ["zero", "hero"])
