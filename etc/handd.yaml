@@ -110,7 +110,13 @@ hardware:
 
 actuator:
   # the I2C bus of the DAC board (N of /dev/i2c-N) and its 7-bit address (0x41: CA0-CA2 floating; one of
-  # the 27 the datasheet's Table 2 lists, 0x10-0x13 .. 0x70-0x72; never 0x73, the global address)
+  # the 27 the datasheet's Table 2 lists, 0x10-0x13 .. 0x70-0x72; never 0x73, the global address).
+  # The 40-pin header's pins differ per module (`i2cdetect -l` lists the buses; docs/INSTALL.md):
+  #   module                 pins 3 (SDA) / 5 (SCL)   pins 27 (SDA) / 28 (SCL)
+  #   Orin (JetPack 6, 5)    /dev/i2c-7               /dev/i2c-1
+  #   Xavier (JetPack 5)     /dev/i2c-8               /dev/i2c-1
+  #   Nano (JetPack 4 only)  /dev/i2c-1               /dev/i2c-0
+  # `sudo make install` allows this bus in the unit (a drop-in); after changing it, run it again.
   i2c_bus: 1
   address: 0x41
   # shortest time between two DAC updates, s

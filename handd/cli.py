@@ -43,6 +43,20 @@ def _parser() -> argparse.ArgumentParser:
     relax.add_argument("--config", type=Path, default=None)
     relax.set_defaults(func=_relax)
 
+    devices = sub.add_parser("devices", help="the capture devices, and which one the config picks")
+    devices.add_argument("--config", type=Path, default=None, help="default /etc/handd/handd.yaml if present")
+    devices.add_argument("--json", action="store_true", help="one JSON object per device")
+    devices.set_defaults(func=_devices)
+
+    selftest = sub.add_parser(
+        "selftest", help="model runtime, microphone and I2C node checked here (handd-selftest.service)"
+    )
+    selftest.add_argument("--config", type=Path, default=None)
+    selftest.add_argument(
+        "--only", action="append", choices=("model", "audio", "i2c"), default=None, help="repeatable"
+    )
+    selftest.set_defaults(func=_selftest)
+
     replay = sub.add_parser(
         "replay", help="the whole pipeline over a recording, simulated hand, JSON on stdout"
     )
@@ -102,6 +116,40 @@ def _relax(args: argparse.Namespace) -> int:
     from handd import daemon
 
     return daemon.main_relax(args.config)
+
+
+def _devices(args: argparse.Namespace) -> int:
+    from handd.config import DEFAULT_CONFIG, load_config
+    from handd.errors import HanddError
+    from handd.listen.capture import list_inputs
+
+    try:
+        path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
+        wanted = load_config(path).audio.capture.device
+        devices = list_inputs(wanted)
+    except (HanddError, ImportError, OSError) as error:
+        print(f"handd devices: {error}", file=sys.stderr)
+        return 2
+    if args.json:
+        for device in devices:
+            print(json.dumps(device))
+    else:
+        for d in devices:
+            mark = "*" if d["chosen"] else " "
+            print(f"{mark} {d['index']:>3}  {d['name']}  ({d['channels']} ch, {d['rate_hz']} Hz)")
+        chosen = [d for d in devices if d["chosen"]]
+        where = f" ({path})" if path else ""
+        if chosen:
+            print(f"audio.capture.device {wanted!r}{where} picks the one marked *")
+        else:
+            print(f"audio.capture.device {wanted!r}{where} matches none of these capture devices")
+    return 0 if any(d["chosen"] for d in devices) else 1
+
+
+def _selftest(args: argparse.Namespace) -> int:
+    from handd import selftest
+
+    return selftest.main(args.config, args.only)
 
 
 def _replay(args: argparse.Namespace) -> int:

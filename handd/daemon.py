@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import os
 import signal
 import sys
 import time
@@ -21,6 +22,7 @@ from typing import Any
 from handd import logs
 from handd.config import DEFAULT_CONFIG, Config, load_config
 from handd.errors import ConfigError, HanddError, ModelError
+from handd.hand import i2c_node
 from handd.hand.actuator import Actuator
 from handd.hand.controller import Controller
 from handd.hand.facade import Hand
@@ -31,6 +33,7 @@ from handd.listen.classifier import Classifier
 from handd.listen.decision import Accepted, Decider
 from handd.listen.features import SAMPLE_RATE
 from handd.listen.trigger import Trigger, Window
+from handd.ops import unit
 from handd.ops.control import ControlServer
 from handd.ops.notify import Notifier
 
@@ -105,6 +108,7 @@ class Pipeline:
                 watch_queue=config.control.watch_queue,
             )
             hand.overruns = lambda: self.source.dropped
+            hand.audio_status = getattr(self.source, "status", None)
             emit.add_listener(hand.watchers.publish)
             if not relaxed:  # the board did not answer at start: nothing may move until it does
                 hand.fault("i2c: the DAC board did not answer at start-up")
@@ -217,7 +221,24 @@ async def _stop_on(stop: asyncio.Event, hand: Hand) -> None:
 def open_bus(config: Config, clock: Callable[[], float], emit: logs.Emitter) -> I2CBus:
     if config.hardware.driver == "simulated":
         return FakeLTC2605(address=config.actuator.address, clock=clock, emit=emit)
-    return SMBusI2C(config.actuator.i2c_bus)
+    bus = SMBusI2C(config.actuator.i2c_bus, config.actuator.address)
+    record: dict[str, Any] = {"event": "i2c_open", "device": str(bus.path), "address": f"0x{bus.address:02x}"}
+    warning = i2c_node.service_warning(bus.path)
+    if warning:
+        record["warning"] = warning
+    emit(record)
+    return bus
+
+
+def unit_problem(
+    config: Config, cgroup_file: Path = Path("/proc/self/cgroup"), dirs: tuple[Path, ...] = unit.UNIT_DIRS
+) -> str | None:
+    """Under systemd: why the unit's DeviceAllow= will not let the configured /dev/i2c-N open, or None."""
+    if config.hardware.driver != "ltc2605" or "INVOCATION_ID" not in os.environ:
+        return None
+    name = unit.unit_of_this_process(cgroup_file)
+    files = unit.unit_files(name, dirs) if name else []
+    return unit.i2c_allowance_problem(config.actuator.i2c_bus, files) if files else None
 
 
 def open_source(config: Config, emit: logs.Emitter) -> AudioSource:
@@ -248,6 +269,18 @@ def main_run(config_path: Path | None, socket_path: Path | None) -> int:
         print(f"handd: {error}", file=sys.stderr)
         return EXIT_CONFIG
     _configure_logs(config)
+    problem = unit_problem(config)
+    if problem:
+        emit(
+            {
+                "event": "config_error",
+                "error": "config_error",
+                "key_path": "actuator.i2c_bus",
+                "message": problem,
+            }
+        )
+        print(f"handd: {problem}", file=sys.stderr)
+        return EXIT_CONFIG
     clock = AudioClock()
     try:
         source = open_source(config, emit)  # a bad recording fails here, before the bus is touched

@@ -14,11 +14,15 @@ from pathlib import Path
 
 import pytest
 
+from handd.config import load_config
+
 REPO = Path(__file__).resolve().parent.parent
 INSTALL_SH = REPO / "scripts" / "install.sh"
 
 # A venv without pip, installed into by this interpreter's pip: skips ensurepip (seconds per install).
 FAST = {"HANDD_INSTALL_PIP": sys.executable}
+# The installed venv's probes must import its own copy, not a work tree's PYTHONPATH.
+CLEAN_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
 
 pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="make is not installed")
 
@@ -78,7 +82,7 @@ def test_install_reinstall_and_uninstall_into_destdir(tmp_path: Path) -> None:
             assert str(root) not in path.read_text(errors="replace"), path
     probe = subprocess.run(
         [str(venv / "bin" / "python"), "-c", "import handd.ops.ctl; print(handd.ops.ctl.__file__)"],
-        capture_output=True, text=True, cwd=tmp_path, check=True,
+        capture_output=True, text=True, cwd=tmp_path, check=True, env=CLEAN_ENV,
     )  # fmt: skip
     assert probe.stdout.startswith(str(venv))
     help_text = subprocess.run(
@@ -86,6 +90,7 @@ def test_install_reinstall_and_uninstall_into_destdir(tmp_path: Path) -> None:
         capture_output=True,
         text=True,
         cwd=tmp_path,
+        env=CLEAN_ENV,
     ).stdout
     assert "exit codes" in help_text
     assert os.readlink(root / "usr" / "local" / "bin" / "handctl") == "/opt/handd/bin/handctl"
@@ -96,6 +101,17 @@ def test_install_reinstall_and_uninstall_into_destdir(tmp_path: Path) -> None:
     assert (root / "etc" / "handd" / "handd.yaml.dist").read_bytes() == config.read_bytes()
     unit = root / "etc" / "systemd" / "system" / "handd.service"
     assert unit.read_bytes() == (REPO / "systemd" / "handd.service").read_bytes()
+    # the I2C node the config names, the selftest unit, the udev rule and i2c-dev at boot
+    bus = load_config(config).actuator.i2c_bus
+    for name in ("handd", "handd-selftest"):
+        drop_in = unit.parent / f"{name}.service.d" / "i2c-bus.conf"
+        assert f"DeviceAllow=/dev/i2c-{bus} rw" in drop_in.read_text()
+    selftest = unit.parent / "handd-selftest.service"
+    assert "ExecStart=/opt/handd/bin/handd selftest" in selftest.read_text()
+    assert f"allows /dev/i2c-{bus}" in out
+    rule = root / "etc" / "udev" / "rules.d" / "60-handd-i2c.rules"
+    assert 'GROUP="i2c", MODE="0660"' in rule.read_text()
+    assert (root / "etc" / "modules-load.d" / "handd-i2c-dev.conf").read_text() == "i2c-dev\n"
     for model in (REPO / "models").glob("*.tflite"):
         assert (venv / "share" / "handd" / "models" / model.name).read_bytes() == model.read_bytes()
         sidecar = model.with_suffix(".json")
@@ -116,7 +132,8 @@ def test_install_reinstall_and_uninstall_into_destdir(tmp_path: Path) -> None:
     # uninstall: the venv, the unit and the link go; the edited config stays
     gone = _run("uninstall", root, config)
     assert gone.returncode == 0, gone.stdout + gone.stderr
-    assert not venv.exists() and not unit.exists()
+    assert not venv.exists() and not unit.exists() and not selftest.exists() and not rule.exists()
+    assert not (unit.parent / "handd.service.d").exists()
     assert not (root / "usr" / "local" / "bin" / "handctl").exists()
     assert installed_config.read_text() == edited
     assert not (root / "etc" / "handd" / "handd.yaml.new").exists()
@@ -147,7 +164,9 @@ def test_unedited_config_is_replaced_and_removed(tmp_path: Path) -> None:
     assert _run("install", root, config, env_extra=wheel).returncode == 0
     venv_python = root / "opt" / "handd" / "bin" / "python"
     code = "import handd.ops.ctl; print(handd.ops.ctl.__file__)"
-    probe = subprocess.run([str(venv_python), "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    probe = subprocess.run(
+        [str(venv_python), "-c", code], capture_output=True, text=True, cwd=tmp_path, env=CLEAN_ENV
+    )
     assert probe.stdout.startswith(str(root / "opt" / "handd")), probe.stderr
     config.write_text("control: {max_clients: 4}\n")
     again = _run("install", root, config, env_extra=wheel)

@@ -19,6 +19,33 @@ MAX_EXPOSURE = 2.0
 
 analyze = shutil.which("systemd-analyze")
 needs_analyze = pytest.mark.skipif(analyze is None, reason="systemd-analyze is not installed")
+# `systemd-analyze security --offline=` came with systemd 250 (JetPack 5 has 245, JetPack 6 249).
+OFFLINE_SECURITY_SINCE = 250
+
+
+def systemd_version(executable: str | None = analyze) -> int | None:
+    """The major version `systemd-analyze --version` reports ("systemd 252 (252.38-1~deb12u1)")."""
+    if executable is None:
+        return None
+    first = subprocess.run([executable, "--version"], capture_output=True, text=True).stdout.split("\n")[0]
+    match = re.match(r"systemd (\d+)", first)
+    return int(match.group(1)) if match else None
+
+
+def _offline_security_skip(executable: str | None = analyze) -> str | None:
+    version = systemd_version(executable)
+    if version is None:
+        return "systemd-analyze is not installed"
+    if version < OFFLINE_SECURITY_SINCE:
+        return (
+            f"systemd {version}: `systemd-analyze security --offline` needs systemd {OFFLINE_SECURITY_SINCE}+"
+        )
+    return None
+
+
+needs_offline_security = pytest.mark.skipif(
+    _offline_security_skip() is not None, reason=str(_offline_security_skip())
+)
 
 
 def directives() -> list[tuple[str, str, str]]:
@@ -70,7 +97,7 @@ def test_verify_passes(checkable_unit: Path) -> None:
     assert complaints == []
 
 
-@needs_analyze
+@needs_offline_security
 def test_security_exposure_is_at_most_two(checkable_unit: Path) -> None:
     result = subprocess.run(
         [str(analyze), "security", "--offline=true", "--no-pager", checkable_unit.name],
@@ -84,6 +111,19 @@ def test_security_exposure_is_at_most_two(checkable_unit: Path) -> None:
     assert match, result.stdout
     exposure = float(match.group(1))
     assert exposure <= MAX_EXPOSURE, result.stdout
+
+
+def test_offline_security_check_is_skipped_before_systemd_250(tmp_path: Path) -> None:
+    """JetPack 6's systemd 249 and JetPack 5's 245 have no `security --offline`: a skip, not a failure."""
+    for version, skipped in ((245, True), (249, True), (250, False), (252, False)):
+        fake = tmp_path / f"systemd-analyze-{version}"
+        fake.write_text(f"#!/bin/sh\necho 'systemd {version} ({version}.1-1)'\necho '+PAM +AUDIT'\n")
+        fake.chmod(0o755)
+        reason = _offline_security_skip(str(fake))
+        assert (reason is not None) == skipped, (version, reason)
+        if skipped:
+            assert f"systemd {version}" in str(reason) and "250" in str(reason)
+    assert _offline_security_skip(None) == "systemd-analyze is not installed"
 
 
 def test_service_contract() -> None:
@@ -109,7 +149,8 @@ def test_service_contract() -> None:
     for key, value in expected.items():
         assert values(key) == [value], key
     assert set(values("SupplementaryGroups")[0].split()) == {"audio", "i2c"}
-    assert sorted(values("DeviceAllow")) == ["/dev/i2c-1 rw", "char-alsa rw"]
+    # The I2C node comes from the installer's drop-in (handd.service.d/i2c-bus.conf), per the configured bus.
+    assert values("DeviceAllow") == ["char-alsa rw"]
     watchdog = values("WatchdogSec")
     assert watchdog == ["5s"]
     # handd stops within 2 s of SIGTERM; systemd must not SIGKILL it before that

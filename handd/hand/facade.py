@@ -49,6 +49,8 @@ class Hand:
         self.history: collections.deque[dict[str, Any]] = collections.deque(maxlen=HISTORY)
         self.counters = {"utterances": 0, "commands": 0, "rejected": 0, "gestures": 0}
         self.overruns: Callable[[], int] = lambda: 0
+        self.audio_status: Callable[[], dict[str, Any]] | None = None
+        """The capture device wanted, open and seen (`handctl status` shows it as ``audio``)."""
         self.watchers = Broadcast(watch_queue)
         """Every record the daemon emits reaches `handctl watch` through this (a listener of the emitter)."""
 
@@ -122,6 +124,7 @@ class Hand:
             "audio_t": round(self.clock(), 3),
             "uptime_s": round(time.monotonic() - self.started_wall, 1),
             "model": self.model_name,
+            **({"audio": self.audio_status()} if self.audio_status else {}),
         }
 
     def request(self, op: str, args: dict[str, Any]) -> dict[str, Any]:

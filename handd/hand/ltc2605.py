@@ -24,6 +24,7 @@ from types import TracebackType
 from typing import Any, Protocol
 
 from handd.errors import I2CError
+from handd.hand import i2c_node
 
 DEFAULT_ADDRESS = 0x41
 GLOBAL_ADDRESS = 0x73
@@ -86,17 +87,32 @@ class SMBusI2C:
 
     blocking = True
 
-    def __init__(self, bus_number: int) -> None:
+    def __init__(self, bus_number: int, address: int = DEFAULT_ADDRESS) -> None:
         import smbus2  # imported here: only the real hardware path needs it
 
         self.bus_number = bus_number
+        self.address = address
+        """The LTC2605 this bus is opened for: named in errors (the open itself addresses no device)."""
+        self.path = i2c_node.node_path(bus_number)
         self._i2c_msg = smbus2.i2c_msg
         try:
             self._bus: Any = smbus2.SMBus(bus_number)
         except OSError as error:
-            raise I2CError(
-                "open", 0, error.errno, f"cannot open /dev/i2c-{bus_number}: {error.strerror or error}"
-            ) from error
+            raise I2CError("open", address, error.errno, self._open_failure(error)) from error
+
+    def _open_failure(self, error: OSError) -> str:
+        reason = f"cannot open {self.path}: {error.strerror or error}"
+        if error.errno == errno_codes.ENOENT:
+            return f"{reason}; {i2c_node.missing_hint(self.path)}"
+        if error.errno == errno_codes.EACCES:
+            problem = i2c_node.access_problem(self.path)
+            return f"{reason}; {problem}" if problem else reason
+        if error.errno == errno_codes.EPERM:  # the device cgroup (systemd's DeviceAllow=) refuses the node
+            return (
+                f"{reason}; the unit does not allow it: DeviceAllow= must name {self.path} (the installer's "
+                "drop-in /etc/systemd/system/handd.service.d/i2c-bus.conf; sudo make install)"
+            )
+        return reason
 
     def write_block(self, address: int, command: int, data: bytes) -> None:
         message = self._i2c_msg.write(address, bytes((command, *data)))

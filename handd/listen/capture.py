@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
+import sys
 import threading
 from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass
@@ -67,9 +69,10 @@ class CaptureSettings:
     """The microphone and how its audio reaches the pipeline."""
 
     device: str | int = setting(
-        "default",
-        "input device: 'default', a device index, or a case-insensitive part of its name "
-        "(an exact name wins over a partial one)",
+        "USB",
+        "input device: a case-insensitive part of its name (the first capture device whose name contains it; "
+        "an exact name wins), a device index, or 'default' (ALSA's default: in a system service usually "
+        "the SoC's own audio, not the USB microphone); `handd devices` lists them",
     )
     device_rate_hz: int = setting(
         0, "rate to open the device at, Hz (0 = the device's default); resampled to 16 kHz", min=0, max=384000
@@ -357,6 +360,11 @@ class PyAudioSource:
         self.device_overflows = 0
         """Blocks PortAudio itself flagged as overflowed (the device buffer overran before the callback)."""
         self.retries = 0
+        self.candidates: list[str] = []
+        """The capture devices PortAudio listed at the last open (``2: 'USB PnP Sound Device: ...'``)."""
+        self.device_name: str | None = None
+        """The device open now, None while there is none."""
+        self.last_error: str | None = None
         self._closed = False
         self._queue: asyncio.Queue[tuple[int, Int16Array]] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -368,6 +376,16 @@ class PyAudioSource:
     @property
     def dropped(self) -> int:
         return self._dropped
+
+    def status(self) -> dict[str, Any]:
+        """For `handctl status`: the device wanted, the one open (None: no audio), the candidates seen."""
+        return {
+            "device": self.device_name,
+            "wanted": self.settings.device,
+            "candidates": list(self.candidates),
+            "retries": self.retries,
+            "last_error": self.last_error,
+        }
 
     def close(self) -> None:
         self._closed = True
@@ -388,6 +406,7 @@ class PyAudioSource:
             except CaptureError as error:
                 attempt += 1
                 self.retries += 1
+                self.last_error = str(error)
                 self.emit(
                     {
                         "event": "capture_retry",
@@ -403,6 +422,7 @@ class PyAudioSource:
                 continue
             attempt = 0
             delay = s.retry_initial_s
+            self.device_name = opened.device_name
             self.emit(
                 {
                     "event": "capture_open",
@@ -425,6 +445,7 @@ class PyAudioSource:
                     }
                 )
             finally:
+                self.device_name = None
                 await self._close_opened(opened)
 
     async def _chunks_of(self, opened: _Opened) -> AsyncIterator[Int16Array]:
@@ -525,10 +546,11 @@ class PyAudioSource:
             self._backend = pyaudio
         backend = self._backend
         try:
-            audio = backend.PyAudio()
+            audio = start_portaudio(backend)
         except Exception as error:  # PortAudio initialisation failed: report it and retry later
             raise CaptureError(str(s.device), f"PortAudio failed to start: {error}") from error
         try:
+            self.candidates = [describe_input(i, info) for i, info in input_devices(audio)]
             index, info = find_device(audio, s.device)
             rate = s.device_rate_hz or round(float(info.get("defaultSampleRate", SAMPLE_RATE)))
             channels = self._choose_channels(audio, index, info, rate)
@@ -595,11 +617,75 @@ class PyAudioSource:
             )
 
 
+@contextlib.contextmanager
+def _quiet_stderr() -> Iterator[None]:
+    """File descriptor 2 to /dev/null for the duration: PortAudio's start-up probes of JACK (and ALSA's of
+    its plugins) print to the process's stderr, from C, on every (re)open; a service's journal gets nothing
+    from them. Other threads' stderr in that moment is lost too: handd's own records go to stdout."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        null = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(null, 2)
+        finally:
+            os.close(null)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def start_portaudio(backend: Any) -> Any:
+    """``backend.PyAudio()`` (PortAudio's initialisation and device scan) without JACK's noise.
+
+    JACK_NO_START_SERVER stops libjack from trying to start a JACK server for a daemon that has none.
+    """
+    os.environ.setdefault("JACK_NO_START_SERVER", "1")
+    with _quiet_stderr():
+        return backend.PyAudio()
+
+
+def input_devices(audio: Any) -> list[tuple[int, dict[str, Any]]]:
+    """(index, info) of every device with input channels, in PortAudio's order."""
+    infos = [audio.get_device_info_by_index(i) for i in range(audio.get_device_count())]
+    return [(i, info) for i, info in enumerate(infos) if int(info.get("maxInputChannels", 0)) > 0]
+
+
+def describe_input(index: int, info: dict[str, Any]) -> str:
+    return f"{index}: {info.get('name')!r}"
+
+
+def list_inputs(device: str | int, backend: Any = None) -> list[dict[str, Any]]:
+    """`handd devices`: every capture device, and whether ``device`` (the config's choice) picks it."""
+    if backend is None:
+        import pyaudio
+
+        backend = pyaudio
+    audio = start_portaudio(backend)
+    try:
+        try:
+            chosen: int | None = find_device(audio, device)[0]
+        except CaptureError:
+            chosen = None
+        return [
+            {
+                "index": i,
+                "name": str(info.get("name", "")),
+                "channels": int(info.get("maxInputChannels", 0)),
+                "rate_hz": round(float(info.get("defaultSampleRate", 0))),
+                "chosen": i == chosen,
+            }
+            for i, info in input_devices(audio)
+        ]
+    finally:
+        audio.terminate()
+
+
 def find_device(audio: Any, device: str | int) -> tuple[int, dict[str, Any]]:
     """(index, info) of the input device ``device`` names; `CaptureError` listing the inputs if none fits."""
-    infos = [audio.get_device_info_by_index(i) for i in range(audio.get_device_count())]
-    inputs = [(i, info) for i, info in enumerate(infos) if int(info.get("maxInputChannels", 0)) > 0]
-    available = ", ".join(f"{i}: {info.get('name')!r}" for i, info in inputs) or "none"
+    inputs = input_devices(audio)
+    available = ", ".join(describe_input(i, info) for i, info in inputs) or "none"
     if isinstance(device, int):
         for i, info in inputs:
             if i == device:

@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from handd.errors import ModelError
-from handd.listen import features
+from handd.listen import features, runtime
 from handd.listen.features import FeatureParams
 
 LABELS: tuple[str, ...] = ("zero", "one", "two", "three", "four", "five", "on", "off", "unknown")
@@ -61,33 +61,13 @@ class Timings:
     dequantize_s: float = 0.0
 
 
-def _interpreter_class() -> Any:
-    try:
-        from ai_edge_litert.interpreter import Interpreter
-
-        return Interpreter
-    except ImportError:
-        pass
-    try:
-        from tflite_runtime.interpreter import Interpreter
-
-        return Interpreter
-    except ImportError as error:
-        raise ModelError(
-            "runtime", "no TFLite runtime: install ai-edge-litert (or tflite-runtime)"
-        ) from error
-
-
 def make_interpreter(model_path: Path, threads: int = 1, xnnpack: bool = True) -> Any:
     """A TFLite interpreter; ``xnnpack=False`` uses the built-in kernels only."""
-    interpreter_class = _interpreter_class()
+    module = runtime.interpreter_module()
+    interpreter_class = module.Interpreter
     kwargs: dict[str, Any] = {"model_path": str(model_path), "num_threads": threads}
     if not xnnpack:
-        try:
-            from ai_edge_litert.interpreter import OpResolverType
-        except ImportError:
-            from tflite_runtime.interpreter import OpResolverType
-        kwargs["experimental_op_resolver_type"] = OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES
+        kwargs["experimental_op_resolver_type"] = module.OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES
     try:
         interpreter = interpreter_class(**kwargs)
         interpreter.allocate_tensors()

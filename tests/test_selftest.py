@@ -1,0 +1,92 @@
+"""`handd devices` and `handd selftest` through the real PortAudio/ALSA stack (ALSA file PCMs, no sound card).
+
+The .asoundrc under a test HOME defines two capture devices, one of them with "usb" in its name, the way a
+Jetson lists its SoC audio and the USB microphone; the default `audio.capture.device` ("USB") must pick the
+second one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+
+ASOUNDRC = """\
+pcm.tegra_hda_test {{
+    type file
+    slave.pcm "null"
+    file "/dev/null"
+    infile "{zero}"
+    format "raw"
+    hint {{ show on description "onboard audio (stands in for the SoC's)" }}
+}}
+pcm.usb_mic_test {{
+    type file
+    slave.pcm "null"
+    file "/dev/null"
+    infile "{zero}"
+    format "raw"
+    hint {{ show on description "USB microphone stand-in" }}
+}}
+"""
+
+
+def _handd(tmp_path: Path, *args: str, config: str = "") -> subprocess.CompletedProcess[str]:
+    pytest.importorskip("pyaudio", reason="pyaudio (PortAudio bindings) is not installed")
+    home = tmp_path / "home"
+    home.mkdir(exist_ok=True)
+    (home / ".asoundrc").write_text(ASOUNDRC.format(zero="/dev/zero"))
+    config_file = tmp_path / "handd.yaml"
+    config_file.write_text(config or "hardware: {driver: simulated}\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("ALSA_CONFIG_PATH", "ALSA_PCM_NAME", "AUDIODEV")}
+    env.update(HOME=str(home), PYTHONPATH=str(REPO))
+    return subprocess.run(
+        [sys.executable, "-m", "handd.cli", *args, "--config", str(config_file)],
+        capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path,
+    )  # fmt: skip
+
+
+def test_devices_lists_the_capture_devices_and_marks_the_usb_one(tmp_path: Path) -> None:
+    result = _handd(tmp_path, "devices", "--json")
+    assert result.returncode == 0, result.stdout + result.stderr
+    devices = [json.loads(line) for line in result.stdout.splitlines()]
+    names = [d["name"] for d in devices]
+    assert "usb_mic_test" in names and "tegra_hda_test" in names
+    (chosen,) = [d for d in devices if d["chosen"]]
+    assert chosen["name"] == "usb_mic_test"
+    text = _handd(tmp_path, "devices")
+    assert "audio.capture.device 'USB'" in text.stdout and "* " in text.stdout
+
+
+def test_devices_fails_when_nothing_matches(tmp_path: Path) -> None:
+    config = "audio: {capture: {device: Blue Yeti}}\nhardware: {driver: simulated}\n"
+    result = _handd(tmp_path, "devices", config=config)
+    assert result.returncode == 1
+    assert "matches none of these capture devices" in result.stdout and "usb_mic_test" in result.stdout
+
+
+def test_selftest_runs_the_model_and_reads_the_microphone(tmp_path: Path) -> None:
+    result = _handd(tmp_path, "selftest")
+    assert result.returncode == 0, result.stdout + result.stderr
+    lines = result.stdout.splitlines()
+    assert any(line.startswith("selftest: model: ok kws.tflite on ") for line in lines), lines
+    assert any(line.startswith("selftest: audio: ok usb_mic_test") for line in lines), lines
+    assert "selftest: all passed" in lines
+
+
+def test_selftest_reports_no_audio_and_a_missing_bus(tmp_path: Path) -> None:
+    config = "audio: {capture: {device: Blue Yeti}}\nactuator: {i2c_bus: 250}\n"
+    result = _handd(tmp_path, "selftest", "--only", "audio", "--only", "i2c", config=config)
+    assert result.returncode == 1
+    assert (
+        "selftest: audio: FAILED no audio" in result.stdout
+        and "no input device has that name" in result.stdout
+    )
+    assert "selftest: i2c: FAILED /dev/i2c-250 does not exist" in result.stdout
+    assert "selftest: 2 failed" in result.stdout
