@@ -1,6 +1,11 @@
 # handd: two commands do everything on a fresh machine: `make demo` and `make test`.
+#
+# What each installs into .venv (scripts/setup.sh): `make demo` the runtime only (what the device gets);
+# `make test`, `make lint` and `make model` the runtime + dev + train extras (TensorFlow and the synthesizers,
+# about 1.7 GB: the training tests need them, and CI runs `make test`, so CI runs them); `make bench` + bench.
 VENV := .venv
 BIN := $(VENV)/bin
+RUNTIME_STAMP := $(VENV)/.setup-runtime
 STAMP := $(VENV)/.setup-done
 BENCH_STAMP := $(VENV)/.bench-done
 
@@ -8,15 +13,19 @@ BENCH_STAMP := $(VENV)/.bench-done
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml scripts/setup.sh
-	bash scripts/setup.sh
+$(RUNTIME_STAMP): pyproject.toml scripts/setup.sh
+	HANDD_EXTRAS= bash scripts/setup.sh
 	touch $@
+
+$(STAMP): pyproject.toml scripts/setup.sh
+	HANDD_EXTRAS=train,dev bash scripts/setup.sh
+	touch $@ $(RUNTIME_STAMP)
 
 $(BENCH_STAMP): $(STAMP)
 	HANDD_EXTRAS=train,dev,bench bash scripts/setup.sh
 	touch $@
 
-demo: $(STAMP)
+demo: $(RUNTIME_STAMP)
 	bash scripts/demo.sh
 
 test: $(STAMP)
