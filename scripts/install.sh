@@ -175,7 +175,7 @@ create_user() {
     getent group audio >/dev/null || { groupadd --system audio && say "created group audio"; }
     if ! getent group i2c >/dev/null; then
         groupadd --system i2c
-        say "created group i2c: /dev/i2c-* must be group i2c, e.g. apt install i2c-tools (its udev rule)"
+        say "created group i2c (the udev rule below gives it /dev/i2c-*)"
     fi
 }
 
