@@ -60,6 +60,17 @@ decision:
   word_thresholds: {}
   # seconds after an accepted word during which other words are rejected (`off` always gets through)
   refractory_s: 1.0
+  # the wearer's enrollment (`handctl enroll` writes it here, in the unit's StateDirectory); a missing file
+  # is no enrollment, a corrupt one or one made for another model is refused and the general model runs
+  enrollment: /var/lib/handd/enrollment.json
+  # accept commands only in the enrolled wearer's voice (`handctl owner-only on|off` switches it live)
+  owner_only: false
+
+enroll:
+  # `handctl enroll`: the words prompted, takes per word (3-20), seconds of free speech for the voice
+  words: [zero, one, two, three, four, five, "on", "off"]
+  takes: 5
+  free_speech_s: 6.0
 
 gestures:
   # word -> [thumb, index, middle, ring, little]; 1 = full contraction, 0 = relaxed.

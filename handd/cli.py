@@ -1,4 +1,4 @@
-"""`handd`: the daemon and its tools (run, replay, classify, eval, train).
+"""`handd`: the daemon and its tools (run, replay, classify, enroll, eval, train).
 
 Every subcommand's implementation lives in its own module and is imported only when chosen, so `classify`
 needs neither pyaudio nor tensorflow and `run` never imports tensorflow.
@@ -68,7 +68,22 @@ def _parser() -> argparse.ArgumentParser:
     classify = sub.add_parser("classify", help="classify whole clips, one JSON line per file")
     classify.add_argument("wavs", type=Path, nargs="+", metavar="WAV")
     classify.add_argument("--model", type=Path, default=None)
+    classify.add_argument(
+        "--enrollment", type=Path, default=None, help="apply this enrollment (handd enroll, handctl enroll)"
+    )
     classify.set_defaults(func=_classify)
+
+    enroll = sub.add_parser(
+        "enroll",
+        help="an enrollment from recordings (label: the folder's name, else the file name's first word)",
+    )
+    enroll.add_argument("inputs", type=Path, nargs="+", metavar="WAV|DIR")
+    enroll.add_argument("--out", type=Path, required=True, help="the enrollment file to write")
+    enroll.add_argument("--model", type=Path, default=None)
+    enroll.add_argument(
+        "--threshold", type=float, default=0.7, help="the decision threshold to calibrate for (default 0.7)"
+    )
+    enroll.set_defaults(func=_enroll)
 
     evaluate = sub.add_parser("eval", help="evaluate a model on labelled clips or a stream")
     eval_sub = evaluate.add_subparsers(metavar="WHAT")
@@ -159,13 +174,18 @@ def _replay(args: argparse.Namespace) -> int:
 
 
 def _classify(args: argparse.Namespace) -> int:
-    from handd.errors import AudioError, ModelError
-    from handd.listen import wavfile
+    from handd.errors import AudioError, EnrollmentError, ModelError
+    from handd.listen import enroll_store, wavfile
     from handd.listen.classifier import DEFAULT_MODEL, Classifier
+    from handd.listen.enrollment import Enrollment
 
+    enrollment = None
     try:
-        model = Classifier.load(args.model or DEFAULT_MODEL)
-    except ModelError as error:
+        model = Classifier.load(args.model or DEFAULT_MODEL, embedding=args.enrollment is not None)
+        if args.enrollment is not None:
+            payload = enroll_store.load(args.enrollment, model.sha256)
+            enrollment = Enrollment.from_payload(payload, str(args.enrollment))
+    except (ModelError, EnrollmentError) as error:
         print(f"handd classify: {error}", file=sys.stderr)
         return 2
     failures = 0
@@ -183,8 +203,41 @@ def _classify(args: argparse.Namespace) -> int:
             "confidence": round(prediction.confidence, 4),
             "scores": prediction.scores,
         }
+        if enrollment is not None and prediction.embedding is not None:
+            scores = enrollment.adapt_scores(prediction.scores, prediction.embedding)
+            label = max(scores, key=lambda name: scores[name])
+            record.update(label=label, confidence=scores[label], scores=scores)
+            record["general"] = {"label": prediction.label, "confidence": round(prediction.confidence, 4)}
+            if enrollment.voice is not None and enrollment.voice.encoder == "model":
+                match = enrollment.voice.match(prediction.embedding)
+                record["voice_match"] = round(match, 4)
+                record["owner"] = match >= enrollment.voice.threshold
         print(json.dumps(record), flush=True)
     return 1 if failures else 0
+
+
+def _enroll(args: argparse.Namespace) -> int:
+    from handd.errors import AudioError, EnrollmentError, ModelError
+    from handd.listen import enroll_store
+    from handd.listen.classifier import DEFAULT_MODEL, Classifier
+    from handd.listen.wearer import enroll_files
+
+    try:
+        model = Classifier.load(args.model or DEFAULT_MODEL, embedding=True)
+        missing = [str(path) for path in args.inputs if not path.exists()]
+        if missing:
+            raise AudioError(missing[0], "no such file or folder")
+        enrollment, used = enroll_files(list(args.inputs), model, args.threshold)
+        enroll_store.save(args.out, enrollment.to_payload())
+    except (ModelError, EnrollmentError, AudioError) as error:
+        print(f"handd enroll: {error}", file=sys.stderr)
+        return 2 if isinstance(error, ModelError) else 1
+    summary = {"out": str(args.out), **enrollment.summary(), "files": {k: len(v) for k, v in used.items()}}
+    summary["calibration"] = enrollment.info.get("calibration", {})
+    if enrollment.voice is not None:
+        summary["voice_threshold"] = enrollment.voice.threshold
+    print(json.dumps(summary), flush=True)
+    return 0
 
 
 def _eval_clips(args: argparse.Namespace) -> int:

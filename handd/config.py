@@ -20,6 +20,7 @@ from handd.hand.gestures import GestureSettings
 from handd.listen.capture import CaptureSettings
 from handd.listen.classifier import DEFAULT_MODEL
 from handd.listen.decision import DecisionSettings
+from handd.listen.enroll_session import EnrollSettings
 from handd.listen.trigger import TriggerSettings
 from handd.ops.control import ControlSettings
 from handd.settings import build, setting
@@ -74,6 +75,7 @@ class Config:
     model: ModelConfig = setting(default_factory=ModelConfig)
     trigger: TriggerSettings = setting(default_factory=TriggerSettings)
     decision: DecisionSettings = setting(default_factory=DecisionSettings)
+    enroll: EnrollSettings = setting(default_factory=EnrollSettings)
     gestures: GestureSettings = setting(default_factory=GestureSettings)
     controller: ControllerSettings = setting(default_factory=ControllerSettings)
     hardware: HardwareConfig = setting(default_factory=HardwareConfig)
@@ -139,4 +141,5 @@ def _resolve_paths(config: Config, base: Path) -> Config:
 
     audio = dataclasses.replace(config.audio, wav_path=absolute(config.audio.wav_path))
     model = dataclasses.replace(config.model, path=absolute(config.model.path))
-    return dataclasses.replace(config, audio=audio, model=model)
+    decision = dataclasses.replace(config.decision, enrollment=absolute(config.decision.enrollment))
+    return dataclasses.replace(config, audio=audio, model=model, decision=decision)

@@ -21,7 +21,7 @@ from typing import Any
 
 from handd import logs
 from handd.config import DEFAULT_CONFIG, Config, load_config
-from handd.errors import ConfigError, HanddError, ModelError
+from handd.errors import ConfigError, ControlError, HanddError, ModelError
 from handd.hand import i2c_node
 from handd.hand.actuator import Actuator
 from handd.hand.controller import Controller
@@ -33,6 +33,7 @@ from handd.listen.classifier import Classifier
 from handd.listen.decision import Accepted, Decider
 from handd.listen.features import SAMPLE_RATE
 from handd.listen.trigger import Trigger, Window
+from handd.listen.wearer import Wearer
 from handd.ops import unit
 from handd.ops.control import ControlServer
 from handd.ops.notify import Notifier
@@ -92,12 +93,12 @@ class Pipeline:
         try:
             relaxed = await actuator.start()  # every channel relaxed before anything else
             try:
-                model = await asyncio.to_thread(
-                    Classifier.load, config.model.path, config.model.threads, config.model.xnnpack
-                )
+                model = await asyncio.to_thread(_load_model, config, emit)
             except ModelError as error:
                 emit({"event": "model_error", **error.context()})
                 return EXIT_CONFIG
+            wearer = Wearer(config.decision, config.enroll, model, emit)
+            await asyncio.to_thread(wearer.load)
             hand = Hand(
                 GestureMachine(config.gestures),
                 Controller(config.controller, emit=emit),
@@ -115,7 +116,7 @@ class Pipeline:
             if self.socket_path is not None:
                 server = ControlServer(
                     dataclasses.replace(config.control, socket_path=str(self.socket_path)),
-                    hand,
+                    Controls(hand, wearer),
                     emit,
                     on_internal_error=lambda error: (
                         hand.fault(f"internal error: {error!r}") if hand else None
@@ -127,7 +128,7 @@ class Pipeline:
             self.notifier.status(f"state {hand.gestures.state}")
             async with asyncio.TaskGroup() as group:
                 group.create_task(actuator.run(), name="actuator")
-                group.create_task(self._listen(model, hand, actuator, stop), name="recognizer")
+                group.create_task(self._listen(model, wearer, hand, actuator, stop), name="recognizer")
                 group.create_task(_stop_on(stop, hand), name="shutdown")
         except* _Shutdown:
             pass
@@ -149,13 +150,18 @@ class Pipeline:
             emit({"event": "stopped", "exit_code": exit_code, "audio_t": round(clock.now(), 3)})
         return exit_code
 
-    async def _listen(self, model: Classifier, hand: Hand, actuator: Actuator, stop: asyncio.Event) -> None:
+    async def _listen(
+        self, model: Classifier, wearer: Wearer, hand: Hand, actuator: Actuator, stop: asyncio.Event
+    ) -> None:
         trigger = Trigger(self.config.trigger)
         decider = Decider(self.config.decision)
         async for chunk in self.source.frames():
             self.clock.advance(len(chunk))
+            wearer.chunk(chunk, self.clock.now())
             for window in trigger.process(chunk):
-                await self._recognize(window, model, decider, hand)
+                await self._recognize(window, model, wearer, decider, hand)
+            if wearer.finished:
+                await asyncio.to_thread(wearer.finish, self.clock.now())
             hand.tick(self.clock.now())
             if self.flush_each_chunk:
                 await actuator.flush()
@@ -163,12 +169,26 @@ class Pipeline:
                 break
         stop.set()
 
-    async def _recognize(self, window: Window, model: Classifier, decider: Decider, hand: Hand) -> None:
+    async def _recognize(
+        self, window: Window, model: Classifier, wearer: Wearer, decider: Decider, hand: Hand
+    ) -> None:
         started = time.perf_counter()
         prediction = await asyncio.to_thread(model.classify, window.samples)
-        compute_s = time.perf_counter() - started
         now = window.decided_t  # the audio time the window was complete, not the end of its chunk
-        outcome = decider.step(prediction.scores, now)
+        if wearer.window(
+            window.samples,
+            window.reason,
+            (window.speech_start_t, window.speech_end_t),
+            (window.start_t, window.end_t),
+            prediction,
+            now,
+        ):
+            return  # a guided enrollment's take: it never reaches the hand
+        scores = wearer.adapt(prediction)
+        voice = wearer.voice(prediction)
+        decider.owner_only = wearer.owner_only
+        outcome = decider.decide(scores, now, voice)
+        compute_s = time.perf_counter() - started
         hand.counters["utterances"] += 1
         record: dict[str, Any] = {
             "event": "utterance",
@@ -180,12 +200,29 @@ class Pipeline:
             "latency_s": round(now - window.speech_end_t + compute_s, 4),
             "compute_ms": round(compute_s * 1000, 2),
         }
+        if wearer.active is not None:
+            best = max(scores, key=lambda label: scores[label])
+            record.update(adapted_label=best, adapted_confidence=round(float(scores[best]), 4))
+        if voice is not None:
+            record["voice_match"] = round(voice[0], 4)
         if isinstance(outcome, Accepted):
             result = hand.command(outcome.word, outcome.confidence, now)
             record.update(word=outcome.word, gesture=result.reason, pose=list(hand.pose))
         else:
             hand.counters["rejected"] += 1
-            record.update(word=None, rejected=decider.last_reason)
+            record.update(word=None, rejected=outcome.reason)
+            if outcome.reason == "not_owner":
+                record["heard_word"] = outcome.word
+                self.emit(
+                    {
+                        "event": "not_owner",
+                        "word": outcome.word,
+                        "confidence": round(outcome.confidence, 4),
+                        "voice_match": outcome.voice_match,
+                        "voice_threshold": voice[1] if voice else None,
+                        "audio_t": round(now, 3),
+                    }
+                )
         record["codes"] = list(hand.controller.status().get("codes", []))
         self.emit(record)
         self.notifier.status(f"state {hand.gestures.state}; last {record.get('word') or '-'}")
@@ -199,6 +236,69 @@ class Pipeline:
         if interval is not None and wall - self._last_watchdog >= interval / 4:
             self._last_watchdog = wall
             self.notifier.watchdog()
+
+
+class Controls:
+    """What the control socket drives: the hand, plus the wearer's enrollment and owner-only mode.
+
+    While a guided enrollment runs the hand stays relaxed and disarmed: starting one ends an override and
+    disarms, and ``arm`` and ``override`` are refused until it ends (``stop`` always gets through).
+    """
+
+    def __init__(self, hand: Hand, wearer: Wearer) -> None:
+        self.hand = hand
+        self.wearer = wearer
+
+    def status(self) -> dict[str, Any]:
+        status = self.hand.status()
+        status["enrollment"] = self.wearer.status()
+        return status
+
+    def subscribe(self) -> contextlib.AbstractAsyncContextManager[Any]:
+        return self.hand.subscribe()
+
+    def request(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
+        now = self.hand.clock()
+        if op == "owner_only":
+            return self.wearer.set_owner_only(bool(args["on"]))
+        if op == "enroll":
+            action = args.get("action", "status")
+            if action == "start":
+                self._relax_for_enrollment()
+                return self.wearer.start(args, now)
+            if action == "cancel":
+                return self.wearer.cancel(now)
+            if action == "reset":
+                return self.wearer.reset()
+            return {"enrollment": self.wearer.status()}
+        if self.wearer.session is not None and op in ("arm", "override"):
+            raise ControlError(
+                "refused", "enrolling: the hand stays relaxed and disarmed until the enrollment ends"
+            )
+        return self.hand.request(op, args)
+
+    def _relax_for_enrollment(self) -> None:
+        if self.wearer.session is not None:
+            raise ControlError("refused", "an enrollment is already running")
+        state = self.hand.gestures.state
+        if state == "override":
+            self.hand.request("release", {})
+            state = self.hand.gestures.state
+        if state == "armed":
+            self.hand.request("disarm", {})
+
+
+def _load_model(config: Config, emit: logs.Emitter) -> Classifier:
+    """The model, with its embedding when an enrollment is configured (without it if it has none)."""
+    path, threads, xnnpack = config.model.path, config.model.threads, config.model.xnnpack
+    if config.decision.enrollment:
+        try:
+            return Classifier.load(path, threads, xnnpack, embedding=True)
+        except ModelError as error:
+            if "embedding" not in str(error):
+                raise
+            emit({"event": "enrollment_refused", **error.context()})
+    return Classifier.load(path, threads, xnnpack)
 
 
 def _describe(failure: BaseException) -> dict[str, Any]:

@@ -4,6 +4,7 @@
     +-- ConfigError                 bad YAML or a value out of range (key_path, value, allowed)
     +-- AudioError                  a WAV that is missing, empty, corrupt or not audio (path)
     +-- ModelError                  a model or sidecar that is missing, corrupt or disagrees (path)
+    +-- EnrollmentError             an enrollment that is corrupt, of another format or another model (path)
     +-- DeviceError                 hardware trouble
     |   +-- CaptureError            the microphone vanished or cannot be opened (device)
     |   +-- I2CError                a failed I2C transfer (errno, address, step)
@@ -60,6 +61,19 @@ class ModelError(HanddError):
     """A model file or sidecar that is missing, corrupt, or disagrees with the other or with the code."""
 
     code = "model_error"
+
+    def __init__(self, path: str, message: str) -> None:
+        self.path = path
+        super().__init__(f"{path}: {message}")
+
+    def context(self) -> dict[str, Any]:
+        return {**super().context(), "file": self.path}
+
+
+class EnrollmentError(HanddError):
+    """An enrollment file that cannot be used: missing, corrupt, another format, made for another model."""
+
+    code = "enrollment_error"
 
     def __init__(self, path: str, message: str) -> None:
         self.path = path

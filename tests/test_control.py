@@ -140,6 +140,11 @@ def _check_parsed(request: Request) -> None:
             assert isinstance(pose, str) and pose.isascii() and len(pose) <= 32
     elif request.op == "history":
         assert set(request.args) == {"n"} and 1 <= request.args["n"] <= 100
+    elif request.op == "enroll":
+        assert request.args["action"] in ("status", "start", "cancel", "reset")
+        assert set(request.args) <= {"action", "words", "takes", "free_speech_s"}
+    elif request.op == "owner_only":
+        assert isinstance(request.args["on"], bool)
     else:
         assert request.args == {}
 

@@ -3,13 +3,19 @@
 The sidecar (``models/kws.json`` beside ``models/kws.tflite``) is the model's description: labels, feature
 parameters, quantization, parameter count, training data, metrics and the sha256 of the .tflite. `load`
 refuses a model whose sidecar disagrees with it or with the feature code.
+
+With ``embedding=True`` each `Prediction` also carries the model's embedding of the window (what
+enrollment adapts on): a model's second output where it has one, else the input of the dense layer that
+feeds the softmax (the pooled features), read with LiteRT's ``experimental_preserve_all_tensors``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,6 +56,8 @@ class Prediction:
     scores: dict[str, float]
     invoke_s: float = 0.0
     feature_s: float = 0.0
+    embedding: npt.NDArray[np.float32] | None = None
+    """The window's embedding (float, dequantized) when the classifier was loaded with ``embedding=True``."""
 
 
 @dataclass
@@ -61,15 +69,23 @@ class Timings:
     dequantize_s: float = 0.0
 
 
-def make_interpreter(model_path: Path, threads: int = 1, xnnpack: bool = True) -> Any:
+def make_interpreter(
+    model_path: Path, threads: int = 1, xnnpack: bool = True, preserve_all_tensors: bool = False
+) -> Any:
     """A TFLite interpreter; ``xnnpack=False`` uses the built-in kernels only."""
     module = runtime.interpreter_module()
     interpreter_class = module.Interpreter
     kwargs: dict[str, Any] = {"model_path": str(model_path), "num_threads": threads}
+    if preserve_all_tensors:
+        kwargs["experimental_preserve_all_tensors"] = True
     if not xnnpack:
         kwargs["experimental_op_resolver_type"] = module.OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES
     try:
-        interpreter = interpreter_class(**kwargs)
+        with warnings.catch_warnings():
+            # LiteRT warns that keeping every tensor is "for debugging": it is how a single-output model's
+            # embedding is read, at the cost of a few kB of activations for the models handd ships.
+            warnings.filterwarnings("ignore", message=".*experimental_preserve_all_tensors.*")
+            interpreter = interpreter_class(**kwargs)
         interpreter.allocate_tensors()
     except (ValueError, RuntimeError) as error:
         raise ModelError(str(model_path), f"not a usable TFLite model ({error})") from error
@@ -88,10 +104,22 @@ class Classifier:
     output_quant: Quantization
     interpreter: Any
     timings: Timings = field(default_factory=Timings)
+    embedding_tensor: int | None = None
+    """Index of the embedding tensor (None: `Prediction.embedding` stays None)."""
+    embedding_quant: Quantization | None = None
+
+    @property
+    def sha256(self) -> str:
+        """The model's sha256 (checked against the sidecar at load): what an enrollment is tied to."""
+        return str(self.sidecar["tflite_sha256"])
 
     @classmethod
     def load(
-        cls, model_path: str | Path = DEFAULT_MODEL, threads: int = 1, xnnpack: bool = True
+        cls,
+        model_path: str | Path = DEFAULT_MODEL,
+        threads: int = 1,
+        xnnpack: bool = True,
+        embedding: bool = False,
     ) -> Classifier:
         path = Path(model_path)
         name = str(path)
@@ -119,10 +147,40 @@ class Classifier:
             output_quant = Quantization(**sidecar["output"]["quantization"])
         except (KeyError, TypeError) as error:
             raise ModelError(str(side), f"sidecar lacks or mangles {error}") from error
-        interpreter = make_interpreter(path, threads=threads, xnnpack=xnnpack)
+        single_output, probe = True, None
+        if embedding:
+            probe = make_interpreter(path, threads=1, xnnpack=False)
+            single_output = len(probe.get_output_details()) == 1
+        interpreter = make_interpreter(
+            path, threads=threads, xnnpack=xnnpack, preserve_all_tensors=embedding and single_output
+        )
         model = cls(path, sidecar, params, labels, input_quant, output_quant, interpreter)
         model._check_tensors(str(side))
+        if embedding:
+            model._find_embedding(probe)
         return model
+
+    def _find_embedding(self, probe: Any) -> None:
+        """The second output, else the activation input of the dense layer that feeds the softmax."""
+        outputs = self.interpreter.get_output_details()
+        index: int | None = None
+        if len(outputs) > 1:
+            index = int(outputs[1]["index"])
+        else:
+            ops = probe._get_ops_details()
+            producer = {int(t): op for op in ops for t in op["outputs"]}
+            op = producer.get(int(outputs[0]["index"]))
+            if op is not None and op["op_name"] == "SOFTMAX":
+                op = producer.get(int(op["inputs"][0]))
+            if op is not None and op["op_name"] == "FULLY_CONNECTED":
+                index = int(op["inputs"][0])
+        if index is None:
+            raise ModelError(str(self.model_path), "exposes no embedding (no second output, no dense head)")
+        detail = next(d for d in self.interpreter.get_tensor_details() if int(d["index"]) == index)
+        scale, zero_point = detail["quantization"]
+        dtype = np.dtype(detail["dtype"]).name
+        self.embedding_tensor = index
+        self.embedding_quant = Quantization(dtype, float(scale), int(zero_point))
 
     def _check_tensors(self, side: str) -> None:
         inp = self.interpreter.get_input_details()[0]
@@ -173,6 +231,16 @@ class Classifier:
         self.timings = Timings(t1 - t0, t2 - t1, time.perf_counter() - t2)
         return probs
 
+    def last_embedding(self) -> npt.NDArray[np.float32] | None:
+        """The embedding of the feature the last `scores` call classified (None without ``embedding``)."""
+        if self.embedding_tensor is None or self.embedding_quant is None:
+            return None
+        raw = np.asarray(self.interpreter.get_tensor(self.embedding_tensor)).reshape(-1)
+        quant = self.embedding_quant
+        if quant.dtype in ("int8", "uint8", "int16"):
+            return ((raw.astype(np.float32) - quant.zero_point) * np.float32(quant.scale)).astype(np.float32)
+        return raw.astype(np.float32)
+
     def predict(self, feature: npt.NDArray[np.float32]) -> Prediction:
         probs = self.scores(feature)
         best = int(np.argmax(probs))
@@ -181,6 +249,7 @@ class Classifier:
             confidence=float(probs[best]),
             scores={label: round(float(p), 4) for label, p in zip(self.labels, probs, strict=True)},
             invoke_s=self.timings.invoke_s,
+            embedding=self.last_embedding(),
         )
 
     def classify(self, samples: npt.NDArray[Any], rate: int = features.SAMPLE_RATE) -> Prediction:
@@ -189,6 +258,4 @@ class Classifier:
         feature = features.compute(samples, self.params, rate)
         t1 = time.perf_counter()
         prediction = self.predict(feature)
-        return Prediction(
-            prediction.label, prediction.confidence, prediction.scores, prediction.invoke_s, t1 - t0
-        )
+        return dataclasses.replace(prediction, feature_s=t1 - t0)

@@ -8,6 +8,11 @@ Pure and synchronous, on audio time (``now`` in stream seconds). Rules, in the o
 4. Within ``refractory_s`` after an accepted word, other words are rejected (``reason="refractory"``),
    so one utterance that produces two windows moves the hand once. ``safety_words`` (``off`` by
    default) pass through the refractory time: relaxing the hand must never wait.
+5. In owner-only mode (``owner_only``, or `Decider.owner_only` switched at run time), a word whose voice
+   match to the enrollment's voice profile is below the profile's threshold is rejected
+   (``reason="not_owner"``), ``off`` included: a person beside the wearer must not move the hand. Without a
+   voice match (no enrollment with a voice profile) owner-only cannot judge and lets words through; the
+   daemon says so in its records and status.
 """
 
 from __future__ import annotations
@@ -22,7 +27,9 @@ from handd.errors import ConfigError
 from handd.listen.classifier import LABELS
 from handd.settings import setting
 
-RejectReason = Literal["no_scores", "invalid_scores", "unknown", "below_threshold", "margin", "refractory"]
+RejectReason = Literal[
+    "no_scores", "invalid_scores", "unknown", "below_threshold", "margin", "refractory", "not_owner"
+]
 
 
 @dataclass(frozen=True)
@@ -45,6 +52,15 @@ class DecisionSettings:
     unknown_label: str = setting("unknown", "the label that is never accepted")
     safety_words: tuple[str, ...] = setting(
         ("off",), "words accepted even within the refractory time (relaxing must never wait)"
+    )
+    enrollment: str = setting(
+        "",
+        "the wearer's enrollment file (`handctl enroll` writes it; the unit's state directory, "
+        "/var/lib/handd/enrollment.json when installed); empty: none, the general model alone",
+    )
+    owner_only: bool = setting(
+        False,
+        "accept commands only in the enrolled wearer's voice (needs an enrollment with a voice profile)",
     )
 
     def check(self, key_path: str) -> None:
@@ -95,6 +111,7 @@ class Rejected:
     confidence: float
     audio_t: float
     reason: RejectReason
+    voice_match: float | None = None
 
 
 class Decider:
@@ -105,20 +122,32 @@ class Decider:
         self._last_accepted_t: float | None = None
         self.last: Accepted | Rejected | None = None
         """The outcome of the latest call, with the rejection reason."""
+        self.owner_only = self.settings.owner_only
+        """Owner-only mode now (the config's value at start; `handctl owner-only` switches it)."""
 
     @property
     def last_reason(self) -> str | None:
         """Why the latest window was rejected (None when it was accepted or nothing was decided yet)."""
         return self.last.reason if isinstance(self.last, Rejected) else None
 
-    def step(self, scores: Mapping[str, float], now: float) -> Accepted | None:
-        """The accepted word for ``scores`` at audio time ``now``, or None (see `last_reason`)."""
-        outcome = self.decide(scores, now)
+    def step(
+        self, scores: Mapping[str, float], now: float, voice: tuple[float, float] | None = None
+    ) -> Accepted | None:
+        """The accepted word for ``scores`` at audio time ``now``, or None (see `last_reason`).
+
+        ``voice`` is (match, threshold) against the wearer's voice profile, when there is one."""
+        outcome = self.decide(scores, now, voice)
         return outcome if isinstance(outcome, Accepted) else None
 
-    def decide(self, scores: Mapping[str, float], now: float) -> Accepted | Rejected:
+    def decide(
+        self, scores: Mapping[str, float], now: float, voice: tuple[float, float] | None = None
+    ) -> Accepted | Rejected:
         """Like `step`, but a rejection comes back as a `Rejected` carrying its reason."""
         outcome = self._decide(scores, now)
+        if isinstance(outcome, Accepted) and self.owner_only and voice is not None:
+            match, threshold = voice
+            if not match >= threshold:  # NaN fails too
+                outcome = Rejected(outcome.word, outcome.confidence, now, "not_owner", round(match, 4))
         if isinstance(outcome, Accepted):
             self._last_accepted_t = now
         self.last = outcome

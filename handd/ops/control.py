@@ -9,10 +9,12 @@ One request per line, one reply line per request::
 
 Ops: ``status``, ``watch``, ``override`` (``pose``: a word from the pose table or five numbers in [0, 1]),
 ``release``, ``arm``, ``disarm``, ``stop`` (latching), ``clear_fault``, ``thermal``, ``history`` (``n``),
-``ping``. ``watch`` turns the connection into a stream: a ``{"event": "status", "status": {...}}`` snapshot,
-then every record the daemon emits, a fresh snapshot every ``watch_status_interval_s``, and
-``{"event": "watch_dropped", "dropped": N}`` when a slow reader made the daemon drop N records; it ends when
-the client leaves. Lines the client sends after ``watch`` are read and ignored.
+``ping``, ``enroll`` (``action``: ``status`` (default), ``start`` with optional ``words``, ``takes`` and
+``free_speech_s``, ``cancel``, ``reset``), ``owner_only`` (``on``: true or false). ``watch`` turns the
+connection into a stream: a ``{"event": "status", "status": {...}}`` snapshot, then every record the
+daemon emits, a fresh snapshot every ``watch_status_interval_s``, and ``{"event": "watch_dropped",
+"dropped": N}`` when a slow reader made the daemon drop N records; it ends when the client leaves. Lines
+the client sends after ``watch`` are read and ignored.
 
 Safety: nothing reaches the hand unless it parsed (`parse_request`, pure) into a known op with valid
 arguments. Malformed input gets an error reply and a ``control_bad_request`` record, a line longer than
@@ -57,8 +59,28 @@ OPS = (
     "thermal",
     "history",
     "ping",
+    "enroll",
+    "owner_only",
 )
-HAND_OPS = frozenset({"override", "release", "arm", "disarm", "stop", "clear_fault", "thermal", "history"})
+HAND_OPS = frozenset(
+    {
+        "override",
+        "release",
+        "arm",
+        "disarm",
+        "stop",
+        "clear_fault",
+        "thermal",
+        "history",
+        "enroll",
+        "owner_only",
+    }
+)
+ENROLL_ACTIONS = ("status", "start", "cancel", "reset")
+ENROLL_TAKES = (3, 20)
+"""Takes per word a guided enrollment may ask for (the issue's floor: at least 3)."""
+ENROLL_MAX_WORDS = 16
+ENROLL_MAX_FREE_SPEECH_S = 60.0
 ERROR_CODES = (
     "line_too_long",
     "not_utf8",
@@ -230,7 +252,12 @@ def number(value: Any, where: str, low: float, high: float, *, whole: bool = Fal
 
 
 def _parse_args(op: str, data: dict[str, Any]) -> dict[str, Any]:
-    allowed = {"override": {"pose"}, "history": {"n"}}.get(op, set())
+    allowed = {
+        "override": {"pose"},
+        "history": {"n"},
+        "enroll": {"action", "words", "takes", "free_speech_s"},
+        "owner_only": {"on"},
+    }.get(op, set())
     unknown = sorted(str(k) for k in data if k not in allowed)
     if unknown:
         what = ", ".join(sorted(allowed)) or "none"
@@ -241,7 +268,43 @@ def _parse_args(op: str, data: dict[str, Any]) -> dict[str, Any]:
         return {"pose": parse_pose(data["pose"])}
     if op == "history":
         return {"n": int(number(data.get("n", 10), "history: n", 1, HISTORY_MAX, whole=True))}
+    if op == "enroll":
+        return _parse_enroll(data)
+    if op == "owner_only":
+        if not isinstance(data.get("on"), bool):
+            raise ControlError("bad_args", "owner_only needs 'on': true or false")
+        return {"on": data["on"]}
     return {}
+
+
+def _parse_enroll(data: dict[str, Any]) -> dict[str, Any]:
+    action = data.get("action", "status")
+    if action not in ENROLL_ACTIONS:
+        raise ControlError("bad_args", f"enroll: action must be one of {', '.join(ENROLL_ACTIONS)}")
+    args: dict[str, Any] = {"action": action}
+    if action != "start":
+        extra = sorted(k for k in data if k != "action")
+        if extra:
+            raise ControlError("bad_args", f"enroll {action}: takes no {extra[0]!r}")
+        return args
+    if "words" in data:
+        words = data["words"]
+        if (
+            not isinstance(words, list)
+            or not 1 <= len(words) <= ENROLL_MAX_WORDS
+            or not all(isinstance(w, str) and WORD_PATTERN.fullmatch(w) for w in words)
+        ):
+            raise ControlError(
+                "bad_args", f"enroll: words must be a list of 1..{ENROLL_MAX_WORDS} lowercase words"
+            )
+        args["words"] = tuple(dict.fromkeys(words))
+    if "takes" in data:
+        low, high = ENROLL_TAKES
+        args["takes"] = int(number(data["takes"], "enroll: takes", low, high, whole=True))
+    if "free_speech_s" in data:
+        seconds = number(data["free_speech_s"], "enroll: free_speech_s", 0.0, ENROLL_MAX_FREE_SPEECH_S)
+        args["free_speech_s"] = float(seconds)
+    return args
 
 
 def _parse_id(value: Any) -> str | int | None:
@@ -669,6 +732,7 @@ async def _until_eof(reader: asyncio.StreamReader) -> None:
 
 
 __all__ = [
+    "ENROLL_ACTIONS",
     "ERROR_CODES",
     "HAND_OPS",
     "OPS",

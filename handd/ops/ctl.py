@@ -8,6 +8,10 @@
   handctl arm | disarm         number words move the hand | are ignored; arm also ends an emergency stop
   handctl stop                 emergency stop: relax every finger and latch until `handctl arm`
   handctl clear-fault | thermal | history | ping
+  handctl enroll               guided enrollment through the daemon's microphone: say each word when asked
+                               (--words, --takes, --free-speech), then talk freely for a few seconds
+  handctl enroll --status | --reset   the enrollment in use | delete it (the general model alone)
+  handctl owner-only on|off    accept commands only in the enrolled wearer's voice
 
 The socket is --socket, else $HANDD_SOCKET, else /run/handd/control.sock. Using it needs membership in the
 group handd (or root).
@@ -476,6 +480,133 @@ def _cmd_ping(connection: Connection, args: argparse.Namespace, out: TextIO) -> 
     return EXIT_OK
 
 
+def _cmd_owner_only(connection: Connection, args: argparse.Namespace, out: TextIO) -> int:
+    reply = connection.ask({"op": "owner_only", "on": args.state == "on"})
+    print(f"owner-only: {'on' if reply.get('owner_only') else 'off'}", file=out)
+    return EXIT_OK
+
+
+def _cmd_enroll(connection: Connection, args: argparse.Namespace, out: TextIO) -> int:
+    if args.status:
+        reply = connection.ask({"op": "enroll", "action": "status"})
+        enrollment = reply.get("enrollment")
+        if args.json or not isinstance(enrollment, dict):
+            print(json.dumps(enrollment, separators=(",", ":")), file=out)
+        else:
+            print(format_enrollment(enrollment), file=out)
+        return EXIT_OK
+    if args.reset:
+        reply = connection.ask({"op": "enroll", "action": "reset"})
+        print("enrollment removed" if reply.get("removed") else "there was no enrollment", file=out)
+        return EXIT_OK
+    return guided_enrollment(connection, args, out)
+
+
+def format_enrollment(enrollment: dict[str, Any]) -> str:
+    """``handctl enroll --status`` for a person."""
+    if not enrollment.get("active"):
+        text = "no enrollment: the general model alone"
+        if enrollment.get("problem"):
+            text += f" ({enrollment['problem']})"
+        return text + f"\nowner-only {enrollment.get('owner_only', 'off')}"
+    words = enrollment.get("words")
+    taken = ", ".join(f"{w} {n}" for w, n in words.items()) if isinstance(words, dict) else _compact(words)
+    encoder = enrollment.get("voice_encoder")
+    voice = f"profile ({encoder})" if enrollment.get("voice_profile") else "no profile"
+    lines = [
+        f"enrollment active for model {enrollment.get('model', '?')}, made {enrollment.get('created', '?')}",
+        f"takes    {taken}",
+        f"voice    {voice}",
+        f"owner-only {enrollment.get('owner_only', 'off')}",
+        f"file     {enrollment.get('file')}",
+    ]
+    return "\n".join(lines)
+
+
+def guided_enrollment(connection: Connection, args: argparse.Namespace, out: TextIO) -> int:
+    """Start a guided enrollment and follow it: prompts, the level meter, each take's verdict."""
+    watch = Connection(connection.path, connection.sock.gettimeout() or 5.0)
+    try:
+        watch.ask({"op": "watch"})  # subscribed before the start, so no prompt is missed
+        request: dict[str, Any] = {"op": "enroll", "action": "start"}
+        if args.words:
+            request["words"] = [w.strip() for w in args.words.split(",") if w.strip()]
+        if args.takes is not None:
+            request["takes"] = args.takes
+        if args.free_speech is not None:
+            request["free_speech_s"] = args.free_speech
+        connection.ask(request)
+        print("enrolling: the hand stays relaxed and disarmed until this ends (Ctrl-C cancels)", file=out)
+        watch.sock.settimeout(args.enroll_timeout)
+        try:
+            return _follow_enrollment(watch, out)
+        except KeyboardInterrupt:
+            with contextlib.suppress(CtlError):
+                connection.ask({"op": "enroll", "action": "cancel"})
+            print("\nenrollment cancelled: the previous enrollment stays in use", file=out)
+            return EXIT_REFUSED
+    finally:
+        watch.close()
+
+
+REASONS = {
+    "clipped": "clipped: speak a little further from the microphone",
+    "too_quiet": "too quiet: speak up or come closer",
+    "cut_off": "cut off: say the word on its own, with a short pause around it",
+    "other_word": "that sounded like another word",
+}
+
+
+def _follow_enrollment(watch: Connection, out: TextIO) -> int:
+    live = out.isatty()
+    while True:
+        record = watch.receive()
+        if record is None:
+            raise CtlError(EXIT_UNREACHABLE, "handd stopped sending enrollment progress")
+        event = record.get("event")
+        if event == "enroll_level":
+            if live:
+                level = _number(record.get("level_dbfs")) or -90.0
+                bar = _bar((level + 60.0) / 60.0, 30, _unicode_ok(out))
+                out.write(f"\r  level {bar} {level:6.1f} dBFS")
+                out.flush()
+            continue
+        if live:
+            out.write("\r" + " " * 60 + "\r")
+        if event == "enroll_prompt":
+            if record.get("word"):
+                print(
+                    f'say "{record["word"]}"  (take {record.get("take")} of {record.get("takes")})', file=out
+                )
+            else:
+                print(
+                    f"now talk freely for {record.get('free_speech_s', 0):g} seconds "
+                    "(anything but the command words)",
+                    file=out,
+                )
+        elif event == "enroll_take":
+            heard = f"heard {record.get('heard')} {(_number(record.get('confidence')) or 0.0):.0%}"
+            loudness = f"{record.get('level_dbfs')} dBFS"
+            if record.get("accepted"):
+                print(f"  ok ({heard}, {loudness})", file=out)
+            else:
+                reason = str(record.get("reason"))
+                print(f"  again: {REASONS.get(reason, reason)} ({heard}, {loudness})", file=out)
+        elif event == "enroll_skipped":
+            print(f"  {record.get('word')}: too few good takes; it keeps the general model", file=out)
+        elif event == "enroll_free_speech":
+            print(f"  {record.get('seconds')} of {record.get('needed')} s", file=out)
+        elif event == "enroll_done":
+            words = record.get("words", {})
+            print(f"enrollment saved to {record.get('file')}: {_compact(words)}", file=out)
+            return EXIT_OK
+        elif event in ("enroll_failed", "enroll_cancelled"):
+            print(f"enrollment {event.removeprefix('enroll_')}: {record.get('message', '')}", file=out)
+            return EXIT_REFUSED
+        elif event == "stopped":
+            raise CtlError(EXIT_UNREACHABLE, "handd stopped during the enrollment")
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="handctl", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -511,6 +642,24 @@ def _parser() -> argparse.ArgumentParser:
     history.add_argument("--json", action="store_true")
     history.set_defaults(func=_cmd_history)
     sub.add_parser("ping", help="is handd there?").set_defaults(func=_cmd_ping)
+    enroll = sub.add_parser("enroll", help="guided enrollment; --status, --reset")
+    which = enroll.add_mutually_exclusive_group()
+    which.add_argument("--status", action="store_true", help="the enrollment in use")
+    which.add_argument("--reset", action="store_true", help="delete the enrollment")
+    enroll.add_argument("--json", action="store_true", help="--status as one JSON line")
+    enroll.add_argument("--words", default=None, help="comma-separated words to enroll (default: all)")
+    enroll.add_argument("--takes", type=int, default=None, help="takes per word (3..20, default 5)")
+    enroll.add_argument("--free-speech", type=float, default=None, help="seconds of free speech")
+    enroll.add_argument(
+        "--enroll-timeout",
+        type=float,
+        default=120.0,
+        help="seconds without progress before giving up (default 120)",
+    )
+    enroll.set_defaults(func=_cmd_enroll)
+    owner = sub.add_parser("owner-only", help="accept commands only in the enrolled wearer's voice")
+    owner.add_argument("state", choices=("on", "off"))
+    owner.set_defaults(func=_cmd_owner_only)
     return parser
 
 

@@ -1,0 +1,355 @@
+"""Enrollment: the general model adapted to its wearer's voice, in numpy, on the device.
+
+What an enrollment holds (all from the model's own embedding of each 1 s window, `Prediction.embedding`):
+
+- per enrolled word, the embeddings of the wearer's takes; a window's match to a word is its cosine
+  similarity to the nearest take, after subtracting a centre (the mean of the negatives bank where the
+  model ships one, else of all the wearer's windows);
+- per word, a calibrated onset ``tau``: the word's log-score is raised by ``boost * max(0, match - tau)``,
+  then the scores are normalized again. ``tau`` is the lowest value at which the calibration negatives (the
+  model's bank of other speakers' words, the wearer's free speech, the wearer's takes of the other words)
+  are not accepted as that word more often than the general model accepts them, at the decision threshold;
+  so the adaptation lifts the wearer's word where the model hesitated and never makes another word pass
+  more often on those negatives;
+- a voice profile (the mean of the wearer's speaker embeddings) and its match threshold, for owner-only.
+
+A word without takes keeps the general model's score. `fit` takes seconds at most (a few hundred
+similarities per candidate onset), `adapt` a few dot products per window.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from handd.errors import EnrollmentError
+
+FloatArray = npt.NDArray[np.float32]
+VERSION = 1
+BOOST = 10.0
+"""Log-score gain per unit of cosine similarity above the onset (chosen on the validation speakers)."""
+TAU_GRID: tuple[float, ...] = tuple(round(0.2 + 0.025 * i, 3) for i in range(33))  # 0.2 .. 1.0
+SCORE_FLOOR = 1e-4
+VOICE_FALSE_ACCEPT = 0.05
+"""Owner-only's voice threshold is set where this share of the bank's other voices would pass."""
+
+
+def _normalize(x: npt.NDArray[Any]) -> FloatArray:
+    x = np.asarray(x, dtype=np.float32)
+    norms = np.linalg.norm(x, axis=-1, keepdims=True)
+    unit: FloatArray = (x / np.maximum(norms, 1e-9)).astype(np.float32)
+    return unit
+
+
+@dataclass(frozen=True)
+class Negatives:
+    """Windows the adaptation must not accept more often: their embeddings and general-model scores."""
+
+    embeddings: FloatArray
+    """(n, d) model embeddings."""
+    scores: FloatArray
+    """(n, len(labels)) the general model's probabilities."""
+    speakers: FloatArray | None = None
+    """(n, d_voice) speaker embeddings of the same windows (for the owner-only threshold), if known."""
+
+    @classmethod
+    def empty(cls, dim: int, labels: int) -> Negatives:
+        return cls(np.zeros((0, dim), np.float32), np.zeros((0, labels), np.float32))
+
+    def __len__(self) -> int:
+        return int(self.embeddings.shape[0])
+
+
+@dataclass(frozen=True)
+class VoiceProfile:
+    """The wearer's voice: a unit centroid of speaker embeddings and the match it takes to be them."""
+
+    encoder: str
+    """Which embedding: ``model`` (the keyword model's own) or a speaker encoder's name."""
+    centroid: FloatArray
+    threshold: float
+    windows: int
+    center: FloatArray | None = None
+    """Subtracted before the cosine (the bank's mean voice), if any."""
+
+    def match(self, speaker_embedding: npt.NDArray[Any]) -> float:
+        """Cosine similarity of a window's speaker embedding to the wearer's centroid (-1..1)."""
+        x = np.asarray(speaker_embedding, np.float32)
+        if self.center is not None:
+            x = x - self.center
+        return float(_normalize(x) @ self.centroid)
+
+
+@dataclass(frozen=True)
+class WordModel:
+    takes: FloatArray
+    """(n, d) the takes' centred, unit embeddings."""
+    tau: float
+
+
+@dataclass(frozen=True)
+class Enrollment:
+    """A fitted enrollment, as the daemon and `handd classify --enrollment` apply it."""
+
+    model_sha256: str
+    model_name: str
+    labels: tuple[str, ...]
+    threshold: float
+    """The decision threshold the onsets were calibrated for."""
+    center: FloatArray
+    words: Mapping[str, WordModel]
+    voice: VoiceProfile | None = None
+    boost: float = BOOST
+    created: str = ""
+    info: Mapping[str, Any] = field(default_factory=dict)
+    """Counts and calibration figures, for `handctl enroll --status`."""
+
+    def adapt(self, scores: npt.NDArray[Any], embedding: npt.NDArray[Any]) -> FloatArray:
+        """Adapted probabilities (in `labels` order) for one window."""
+        adapted: FloatArray = self.adapt_many(
+            np.asarray(scores, np.float32)[None, :], np.asarray(embedding, np.float32)[None, :]
+        )[0]
+        return adapted
+
+    def adapt_many(self, scores: npt.NDArray[Any], embeddings: npt.NDArray[Any]) -> FloatArray:
+        logits = np.log(np.clip(np.asarray(scores, np.float64), SCORE_FLOOR, 1.0))
+        z = _normalize(np.asarray(embeddings, np.float32) - self.center)
+        for word, model in self.words.items():
+            column = self.labels.index(word)
+            match = (z @ model.takes.T).max(axis=1)
+            logits[:, column] += self.boost * np.maximum(0.0, match - model.tau)
+        logits -= logits.max(axis=1, keepdims=True)
+        probs = np.exp(logits)
+        adapted: FloatArray = (probs / probs.sum(axis=1, keepdims=True)).astype(np.float32)
+        return adapted
+
+    def adapt_scores(self, scores: Mapping[str, float], embedding: npt.NDArray[Any]) -> dict[str, float]:
+        vector = np.array([float(scores.get(label, 0.0)) for label in self.labels], np.float32)
+        adapted = self.adapt(vector, embedding)
+        return {label: round(float(p), 4) for label, p in zip(self.labels, adapted, strict=True)}
+
+    def summary(self) -> dict[str, Any]:
+        """What `handctl enroll --status` and `handctl status` show."""
+        return {
+            "model": self.model_name,
+            "created": self.created,
+            "words": {word: int(model.takes.shape[0]) for word, model in self.words.items()},
+            "voice_profile": self.voice is not None,
+            **({"voice_encoder": self.voice.encoder} if self.voice else {}),
+        }
+
+    # ------------------------------------------------------------------------------------------ storage
+
+    def to_payload(self) -> dict[str, Any]:
+        return {
+            "version": VERSION,
+            "created": self.created,
+            "model": {"name": self.model_name, "sha256": self.model_sha256},
+            "labels": list(self.labels),
+            "threshold": self.threshold,
+            "boost": self.boost,
+            "center": _floats(self.center),
+            "words": {
+                word: {"tau": model.tau, "takes": [_floats(row) for row in model.takes]}
+                for word, model in self.words.items()
+            },
+            "voice": None
+            if self.voice is None
+            else {
+                "encoder": self.voice.encoder,
+                "centroid": _floats(self.voice.centroid),
+                "threshold": self.voice.threshold,
+                "windows": self.voice.windows,
+                "center": None if self.voice.center is None else _floats(self.voice.center),
+            },
+            "info": dict(self.info),
+        }
+
+    @classmethod
+    def from_payload(cls, payload: Mapping[str, Any], path: str = "enrollment") -> Enrollment:
+        """The enrollment a stored payload describes; `EnrollmentError` when it does not hold together."""
+        try:
+            if payload["version"] != VERSION:
+                raise EnrollmentError(path, f"enrollment version {payload['version']} is not {VERSION}")
+            labels = tuple(str(label) for label in payload["labels"])
+            center = np.asarray(payload["center"], np.float32)
+            words = {}
+            for word, entry in dict(payload["words"]).items():
+                if word not in labels or word == "unknown":
+                    raise EnrollmentError(path, f"word {word!r} is not one of the model's commands")
+                takes = np.asarray(entry["takes"], np.float32)
+                if takes.ndim != 2 or takes.shape[1] != center.shape[0] or takes.shape[0] == 0:
+                    raise EnrollmentError(path, f"word {word!r}: takes do not fit the embedding")
+                words[word] = WordModel(_normalize(takes), float(entry["tau"]))
+            voice = None
+            if payload.get("voice") is not None:
+                entry = payload["voice"]
+                voice = VoiceProfile(
+                    str(entry["encoder"]),
+                    _normalize(np.asarray(entry["centroid"], np.float32)),
+                    float(entry["threshold"]),
+                    int(entry["windows"]),
+                    None if entry.get("center") is None else np.asarray(entry["center"], np.float32),
+                )
+            return cls(
+                model_sha256=str(payload["model"]["sha256"]),
+                model_name=str(payload["model"].get("name", "")),
+                labels=labels,
+                threshold=float(payload["threshold"]),
+                center=center,
+                words=words,
+                voice=voice,
+                boost=float(payload["boost"]),
+                created=str(payload.get("created", "")),
+                info=dict(payload.get("info", {})),
+            )
+        except (KeyError, TypeError, ValueError, AttributeError) as error:
+            raise EnrollmentError(path, f"enrollment payload lacks or mangles {error}") from None
+
+
+def _floats(values: npt.NDArray[Any]) -> list[float]:
+    return [round(float(v), 6) for v in np.asarray(values).reshape(-1)]
+
+
+def _decide(probs: npt.NDArray[Any], threshold: float, unknown: int) -> npt.NDArray[np.int64]:
+    top = np.argmax(probs, axis=1)
+    confident = probs[np.arange(len(top)), top] >= threshold
+    return np.where(confident, top, unknown).astype(np.int64)
+
+
+def fit(
+    takes: Mapping[str, Sequence[npt.NDArray[Any]]],
+    *,
+    labels: Sequence[str],
+    model_sha256: str,
+    model_name: str = "",
+    threshold: float = 0.7,
+    take_scores: Mapping[str, Sequence[npt.NDArray[Any]]] | None = None,
+    other_speech: Sequence[npt.NDArray[Any]] = (),
+    other_scores: Sequence[npt.NDArray[Any]] = (),
+    bank: Negatives | None = None,
+    voice_windows: Sequence[npt.NDArray[Any]] = (),
+    voice_encoder: str = "model",
+    boost: float = BOOST,
+    unknown_label: str = "unknown",
+    center_on: str = "wearer",
+) -> Enrollment:
+    """An enrollment from the wearer's takes (word -> embeddings) and what calibrates it.
+
+    ``take_scores`` (the general model's probabilities of the same takes) and ``other_speech`` /
+    ``other_scores`` (the wearer's windows that are no command: free speech, other words) join the
+    ``bank`` as calibration negatives. ``voice_windows`` are speaker embeddings of the wearer (the model's
+    embeddings when ``voice_encoder`` is ``model``); with them the enrollment gets a voice profile whose
+    threshold lets `VOICE_FALSE_ACCEPT` of the bank's other voices through (without a bank: the lowest
+    leave-one-out match of the wearer's own windows).
+    """
+    started = time.perf_counter()
+    labels = tuple(labels)
+    unknown = labels.index(unknown_label)
+    words = {w: np.asarray(list(v), np.float32) for w, v in takes.items() if len(v)}
+    for word in words:
+        if word not in labels or word == unknown_label:
+            raise EnrollmentError("enrollment", f"{word!r} is not one of the model's commands")
+    if not words:
+        raise EnrollmentError("enrollment", "no takes of any command word")
+    dim = next(iter(words.values())).shape[1]
+    n_labels = len(labels)
+    own_other = np.asarray(list(other_speech), np.float32).reshape(-1, dim)
+    everything = np.concatenate([*words.values(), own_other])
+    bank = bank if bank is not None and len(bank) else None
+    if center_on == "bank" and bank is not None:
+        center = bank.embeddings.mean(axis=0).astype(np.float32)
+    else:
+        center = everything.mean(axis=0).astype(np.float32)
+
+    # Calibration negatives, per word: the bank, the wearer's other speech, the wearer's other words.
+    neg_e = [bank.embeddings] if bank is not None else []
+    neg_p = [bank.scores] if bank is not None else []
+    neg_word: list[npt.NDArray[Any]] = [np.full(len(bank), "", object)] if bank is not None else []
+    if len(own_other) and len(other_scores) == len(own_other):
+        neg_e.append(own_other)
+        neg_p.append(np.asarray(list(other_scores), np.float32).reshape(-1, n_labels))
+        neg_word.append(np.full(len(own_other), "", object))
+    if take_scores is not None:
+        for word, embeddings in words.items():
+            scored = np.asarray(list(take_scores.get(word, ())), np.float32).reshape(-1, n_labels)
+            if len(scored) == len(embeddings):
+                neg_e.append(embeddings)
+                neg_p.append(scored)
+                neg_word.append(np.full(len(embeddings), word, object))
+    negatives_e = np.concatenate(neg_e) if neg_e else np.zeros((0, dim), np.float32)
+    negatives_p = np.concatenate(neg_p) if neg_p else np.zeros((0, n_labels), np.float32)
+    negatives_word = np.concatenate(neg_word) if neg_word else np.zeros(0, object)
+
+    models = {word: WordModel(_normalize(e - center), 1.0) for word, e in words.items()}
+    base_logits = np.log(np.clip(negatives_p.astype(np.float64), SCORE_FLOOR, 1.0))
+    baseline = _decide(negatives_p, threshold, unknown) if len(negatives_p) else np.zeros(0, np.int64)
+    z = _normalize(negatives_e - center) if len(negatives_e) else negatives_e
+    calibration: dict[str, Any] = {}
+    for word in words:
+        column = labels.index(word)
+        keep = negatives_word != word  # a take of this word is no negative for it
+        allowed = int(np.sum(baseline[keep] == column))
+        logits = base_logits[keep]
+        match = (z[keep] @ models[word].takes.T).max(axis=1) if keep.any() else np.zeros(0)
+        chosen = 1.0
+        for tau in TAU_GRID:  # lowest onset (largest lift) that accepts no negative more often
+            lifted = logits.copy()
+            lifted[:, column] += boost * np.maximum(0.0, match - tau)
+            lifted -= lifted.max(axis=1, keepdims=True)
+            probs = np.exp(lifted)
+            probs /= probs.sum(axis=1, keepdims=True)
+            if int(np.sum(_decide(probs, threshold, unknown) == column)) <= allowed:
+                chosen = tau
+                break
+        models[word] = WordModel(models[word].takes, chosen)
+        calibration[word] = {"tau": chosen, "negatives": int(keep.sum()), "accepted_by_model": allowed}
+
+    voice = None
+    if len(voice_windows):
+        voice = _voice_profile(np.asarray(list(voice_windows), np.float32), voice_encoder, bank)
+    info = {
+        "takes": {word: int(e.shape[0]) for word, e in words.items()},
+        "other_speech_windows": len(own_other),
+        "bank": len(bank) if bank is not None else 0,
+        "calibration": calibration,
+        "fit_s": round(time.perf_counter() - started, 3),
+    }
+    return Enrollment(
+        model_sha256,
+        model_name,
+        labels,
+        threshold,
+        center,
+        models,
+        voice=voice,
+        boost=boost,
+        created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        info=info,
+    )
+
+
+def _voice_profile(windows: FloatArray, encoder: str, bank: Negatives | None) -> VoiceProfile:
+    others = None
+    if bank is not None:
+        others = bank.speakers if encoder != "model" else bank.embeddings
+    center = others.mean(axis=0).astype(np.float32) if others is not None and len(others) else None
+    shifted = windows - center if center is not None else windows
+    own = _normalize(shifted)
+    centroid = _normalize(own.mean(axis=0))
+    profile = VoiceProfile(encoder, centroid, 0.0, len(own), center)
+    if others is not None and len(others):
+        matches = np.array([profile.match(other) for other in others])
+        threshold = float(np.quantile(matches, 1.0 - VOICE_FALSE_ACCEPT))
+    elif len(own) > 1:  # leave-one-out: the lowest match of a wearer window to the others' centroid
+        loo = [float(own[i] @ _normalize(np.delete(own, i, axis=0).mean(axis=0))) for i in range(len(own))]
+        threshold = min(loo)
+    else:
+        threshold = 0.0
+    return dataclasses.replace(profile, threshold=round(threshold, 4))

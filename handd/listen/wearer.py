@@ -1,0 +1,360 @@
+"""The wearer, as the daemon runs it: the active enrollment, owner-only mode, and a guided session.
+
+`Wearer.load` reads the configured enrollment at start. A missing file is no enrollment; a corrupt one, one
+of another format or one made for another model is refused with one ``enrollment_refused`` record naming
+the file and why, and the daemon runs on the general model. `adapt` applies the enrollment to a window's
+prediction; `voice` gives (match, threshold) for owner-only. A guided session (`start`) takes the windows
+(`window` returns True for each one it consumed, so the daemon does not act on them) until it has its
+takes and free speech; `finish` then fits, saves (atomically, `enroll_store`) and activates the new
+enrollment. The hand side of enrolling (relaxed, disarmed) is the daemon's business.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from handd.errors import ControlError, EnrollmentError
+from handd.listen import enroll_store
+from handd.listen.classifier import Classifier, Prediction
+from handd.listen.decision import DecisionSettings
+from handd.listen.enroll_session import EnrollSettings, GuidedSession
+from handd.listen.enrollment import Enrollment, Negatives, fit
+
+Record = dict[str, Any]
+BANK_FORMAT = "handd-enroll-bank/1"
+
+
+def bank_path(model_path: str | Path) -> Path:
+    """Where a model's calibration bank sits: ``models/kws.tflite`` -> ``models/kws.bank.npz``."""
+    return Path(model_path).with_suffix(".bank.npz")
+
+
+def load_bank(model: Classifier) -> Negatives | None:
+    """The model's bank of other speakers' windows (embeddings, scores), if it ships one for this model."""
+    path = bank_path(model.model_path)
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if str(data["format"]) != BANK_FORMAT or str(data["model_sha256"]) != model.sha256:
+                return None
+            speakers = data["speakers"].astype(np.float32) if "speakers" in data.files else None
+            return Negatives(
+                data["embeddings"].astype(np.float32), data["scores"].astype(np.float32), speakers
+            )
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def fit_session(
+    session: GuidedSession, model: Classifier, threshold: float, bank: Negatives | None
+) -> Enrollment:
+    """The enrollment a finished guided session makes."""
+    takes: dict[str, list[npt.NDArray[np.float32]]] = {}
+    take_scores: dict[str, list[npt.NDArray[np.float32]]] = {}
+    for take in session.takes:
+        takes.setdefault(take.word, []).append(take.embedding)
+        take_scores.setdefault(take.word, []).append(take.scores)
+    free = [take.embedding for take in session.free_speech]
+    return fit(
+        takes,
+        labels=model.labels,
+        model_sha256=model.sha256,
+        model_name=model.model_path.stem,
+        threshold=threshold,
+        take_scores=take_scores,
+        other_speech=free,
+        other_scores=[take.scores for take in session.free_speech],
+        bank=bank,
+        voice_windows=[take.embedding for take in session.takes] + free,
+    )
+
+
+class Wearer:
+    """The daemon's enrollment state. All calls happen on the event loop, except `finish` (a thread)."""
+
+    def __init__(
+        self,
+        settings: DecisionSettings,
+        enroll: EnrollSettings,
+        model: Classifier,
+        emit: Callable[[Record], None],
+    ) -> None:
+        self.settings = settings
+        self.enroll_settings = enroll
+        self.model = model
+        self.emit = emit
+        self.path = Path(settings.enrollment) if settings.enrollment else None
+        self.active: Enrollment | None = None
+        self.problem: str | None = None
+        self.session: GuidedSession | None = None
+        self.bank = load_bank(model) if model.embedding_tensor is not None else None
+        self.owner_only = settings.owner_only
+
+    # -- start-up
+
+    def load(self) -> None:
+        self.active, self.problem = None, None
+        if self.path is None or not self.path.exists():
+            return
+        try:
+            payload = enroll_store.load(self.path, self.model.sha256)
+            self.active = Enrollment.from_payload(payload, str(self.path))
+        except EnrollmentError as error:
+            self.problem = str(error)
+            self.emit({"event": "enrollment_refused", **error.context()})
+            return
+        self.emit({"event": "enrollment_loaded", "file": str(self.path), **self.active.summary()})
+        if self.owner_only and self.active.voice is None:
+            self.emit({"event": "owner_only_unavailable", "why": "the enrollment has no voice profile"})
+
+    # -- every window
+
+    def adapt(self, prediction: Prediction) -> Mapping[str, float]:
+        if self.active is None or prediction.embedding is None:
+            return prediction.scores
+        return self.active.adapt_scores(prediction.scores, prediction.embedding)
+
+    def voice(self, prediction: Prediction) -> tuple[float, float] | None:
+        """(match, threshold) of the window's voice against the wearer's, when there is a profile."""
+        active = self.active
+        if active is None or active.voice is None or prediction.embedding is None:
+            return None
+        if active.voice.encoder != "model":
+            return None  # a speaker encoder the daemon does not run
+        return active.voice.match(prediction.embedding), active.voice.threshold
+
+    # -- control requests
+
+    def status(self) -> Record:
+        owner = "on" if self.owner_only else "off"
+        if self.owner_only and (self.active is None or self.active.voice is None):
+            owner = "on (unavailable: no voice profile)"
+        status: Record = {
+            "active": self.active is not None,
+            "file": str(self.path) if self.path else None,
+            "owner_only": owner,
+        }
+        if self.active is not None:
+            status.update(self.active.summary())
+        if self.problem:
+            status["problem"] = self.problem
+        if self.session is not None:
+            status["session"] = self.session.status()
+        return status
+
+    def set_owner_only(self, on: bool) -> Record:
+        if on and (self.active is None or self.active.voice is None):
+            raise ControlError(
+                "refused", "owner-only needs an enrollment with a voice profile: handctl enroll"
+            )
+        self.owner_only = on
+        self.emit({"event": "owner_only", "on": on})
+        return {"owner_only": on}
+
+    def start(self, args: Mapping[str, Any], now: float) -> Record:
+        if self.path is None:
+            raise ControlError("refused", "no enrollment file is configured (decision.enrollment)")
+        if self.model.embedding_tensor is None:
+            raise ControlError("refused", "the model exposes no embedding to enroll on")
+        if self.session is not None:
+            raise ControlError("refused", "an enrollment is already running")
+        settings = self.enroll_settings
+        words = tuple(args.get("words", settings.words))
+        unknown = [w for w in words if w not in self.model.labels or w == "unknown"]
+        if unknown:
+            raise ControlError("refused", f"{unknown[0]!r} is not a command word of the model")
+        takes = int(args.get("takes", settings.takes))
+        settings = replace(
+            settings,
+            words=words,
+            takes=takes,
+            min_takes=min(settings.min_takes, takes),
+            free_speech_s=float(args.get("free_speech_s", settings.free_speech_s)),
+        )
+        self.session = GuidedSession(settings, self.model.labels)
+        self.emit({"event": "enroll_started", "words": list(words), "takes": takes, "audio_t": round(now, 3)})
+        for record in self.session.begin(now):
+            self.emit(record)
+        return {"session": self.session.status()}
+
+    def cancel(self, now: float) -> Record:
+        if self.session is None:
+            raise ControlError("refused", "no enrollment is running")
+        self.session = None
+        self.emit({"event": "enroll_cancelled", "audio_t": round(now, 3)})
+        return {"cancelled": True}
+
+    def reset(self) -> Record:
+        if self.session is not None:
+            raise ControlError("refused", "an enrollment is running: cancel it first")
+        removed = False
+        if self.path is not None:
+            try:
+                removed = enroll_store.remove(self.path)
+            except EnrollmentError as error:
+                raise ControlError("refused", str(error)) from None
+        self.active, self.problem = None, None
+        self.emit({"event": "enrollment_reset", "file": str(self.path), "removed": removed})
+        return {"removed": removed}
+
+    # -- the guided session
+
+    def chunk(self, samples: npt.NDArray[Any], now: float) -> None:
+        if self.session is not None:
+            record = self.session.level(samples, now)
+            if record is not None:
+                self.emit(record)
+
+    def window(
+        self,
+        samples: npt.NDArray[Any],
+        reason: str,
+        speech: tuple[float, float],
+        span: tuple[float, float],
+        prediction: Prediction,
+        now: float,
+    ) -> bool:
+        """True when a guided session took the window (the daemon then does not act on it)."""
+        session = self.session
+        if session is None or session.phase == "done":
+            return False
+        scores = np.array([prediction.scores[label] for label in self.model.labels], np.float32)
+        embedding = prediction.embedding
+        if embedding is None:
+            return True
+        for record in session.window(
+            samples, reason, speech[0], speech[1], span[0], span[1], scores, embedding, now
+        ):
+            self.emit(record)
+        return True
+
+    @property
+    def finished(self) -> bool:
+        return self.session is not None and self.session.phase == "done"
+
+    def finish(self, now: float) -> Record:
+        """Fit, save and activate the finished session's enrollment (blocking: run it in a thread)."""
+        session = self.session
+        assert session is not None and self.path is not None
+        started = time.perf_counter()
+        try:
+            if not session.takes:
+                raise EnrollmentError(str(self.path), "no take was kept: nothing to enroll")
+            enrollment = fit_session(session, self.model, self.settings.threshold, self.bank)
+            enroll_store.save(self.path, enrollment.to_payload())
+        except EnrollmentError as error:
+            self.session = None
+            record = {"event": "enroll_failed", **error.context(), "audio_t": round(now, 3)}
+            self.emit(record)
+            return record
+        self.session = None
+        self.active, self.problem = enrollment, None
+        record = {
+            "event": "enroll_done",
+            "file": str(self.path),
+            **enrollment.summary(),
+            "skipped": session.skipped,
+            "fit_s": round(time.perf_counter() - started, 3),
+            "audio_t": round(now, 3),
+        }
+        self.emit(record)
+        return record
+
+
+# ----------------------------------------------------------------------------------------------- offline
+
+COMMAND_SEPARATORS = "_-. "
+
+
+def label_of_file(path: Path, labels: tuple[str, ...], unknown: str = "unknown") -> str | None:
+    """A recording's word: its folder's name (Speech Commands layout), else its file name's first word;
+    None when neither is a command (the file is other speech: voice profile and calibration only)."""
+    commands = [label for label in labels if label != unknown]
+    folder = path.parent.name.lower()
+    if folder in commands:
+        return folder
+    first = path.stem.lower()
+    for separator in COMMAND_SEPARATORS:
+        first = first.split(separator)[0]
+    return first if first in commands else None
+
+
+def recordings(paths: list[Path]) -> list[Path]:
+    """WAV files named on the command line: files as given, folders searched (sorted) for ``*.wav``."""
+    found: list[Path] = []
+    for path in paths:
+        if path.is_dir():
+            found += sorted(p for p in path.rglob("*.wav") if not p.name.startswith("."))
+        else:
+            found.append(path)
+    return found
+
+
+def speech_windows(
+    samples: npt.NDArray[np.float64], window: int = 16000, hop: int = 8000, below_peak_db: float = 20.0
+) -> list[npt.NDArray[np.float64]]:
+    """A long recording of free speech as 1 s windows (half overlapping) that hold speech: windows within
+    ``below_peak_db`` of the loudest one. A clip of 1.5 s or less is one window, as `classify` takes it."""
+    from handd.listen.wavfile import one_second
+
+    if samples.shape[0] <= window * 3 // 2:
+        return [one_second(samples)]
+    starts = range(0, samples.shape[0] - window + 1, hop)
+    chunks = [samples[start : start + window] for start in starts]
+    power = np.array([float(np.mean(c * c)) + 1e-9 for c in chunks])
+    loud = 10 * np.log10(power / power.max()) >= -below_peak_db
+    return [chunk for chunk, keep in zip(chunks, loud, strict=True) if keep]
+
+
+def enroll_files(
+    paths: list[Path], model: Classifier, threshold: float = 0.7
+) -> tuple[Enrollment, dict[str, list[str]]]:
+    """An enrollment from recordings (see `label_of_file`); raises `AudioError` for an unreadable one."""
+    from handd.listen import wavfile
+
+    takes: dict[str, list[npt.NDArray[np.float32]]] = {}
+    take_scores: dict[str, list[npt.NDArray[np.float32]]] = {}
+    other: list[npt.NDArray[np.float32]] = []
+    other_scores: list[npt.NDArray[np.float32]] = []
+    used: dict[str, list[str]] = {}
+    for path in recordings(paths):
+        samples = wavfile.read(path)
+        word = label_of_file(path, model.labels)
+        windows = [wavfile.one_second(samples)] if word else speech_windows(samples)
+        for window in windows:
+            prediction = model.classify(window)
+            assert prediction.embedding is not None
+            scores = np.array([prediction.scores[label] for label in model.labels], np.float32)
+            if word:
+                takes.setdefault(word, []).append(prediction.embedding)
+                take_scores.setdefault(word, []).append(scores)
+            else:
+                other.append(prediction.embedding)
+                other_scores.append(scores)
+        used.setdefault(word or "other speech", []).append(str(path))
+    if not takes:
+        raise EnrollmentError(
+            "enrollment", "no recording of a command word (name a folder or file after the word)"
+        )
+    voice = [e for embeddings in takes.values() for e in embeddings] + other
+    enrollment = fit(
+        takes,
+        labels=model.labels,
+        model_sha256=model.sha256,
+        model_name=model.model_path.stem,
+        threshold=threshold,
+        take_scores=take_scores,
+        other_speech=other,
+        other_scores=other_scores,
+        bank=load_bank(model),
+        voice_windows=voice,
+    )
+    return enrollment, used

@@ -1,0 +1,166 @@
+"""Enrollment in numpy (issue 15): prototypes lift the wearer's words, calibration keeps others out.
+
+Synthetic embeddings: each word is a direction, each speaker a shift; the "general model" is unsure of
+the wearer's takes. The real-speech figures are `handd eval enroll`'s (docs/ENROLL.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from handd.errors import EnrollmentError
+from handd.listen.decision import Decider, DecisionSettings
+from handd.listen.enrollment import Enrollment, Negatives, fit
+
+LABELS = ("zero", "one", "two", "three", "four", "five", "on", "off", "unknown")
+DIM = 32
+RNG = np.random.default_rng(15)
+WORDS = {label: RNG.normal(size=DIM) for label in LABELS}
+WEARER = RNG.normal(size=DIM) * 0.8
+
+
+def embed(word: str, voice: np.ndarray, n: int, noise: float = 0.3) -> np.ndarray:
+    return np.stack([WORDS[word] + voice + RNG.normal(scale=noise, size=DIM) for _ in range(n)]).astype(
+        np.float32
+    )
+
+
+def unsure(word: str, n: int, p: float = 0.5) -> np.ndarray:
+    """General-model scores that lean to ``word`` at ``p`` (below the 0.7 threshold) and unknown."""
+    scores = np.full((n, len(LABELS)), (1 - p) / (len(LABELS) - 1), np.float32)
+    scores[:, LABELS.index(word)] = p
+    return scores
+
+
+def bank(n_per_word: int = 20) -> Negatives:
+    embeddings, scores = [], []
+    for word in LABELS:
+        voice = RNG.normal(size=DIM) * 0.8
+        embeddings.append(embed(word, voice, n_per_word))
+        scores.append(unsure(word, n_per_word, 0.9 if word != "unknown" else 0.6))
+    return Negatives(np.concatenate(embeddings), np.concatenate(scores))
+
+
+def wearer_enrollment(words: tuple[str, ...] = ("two", "three"), **extra: object) -> Enrollment:
+    return fit(
+        {w: list(embed(w, WEARER, 5)) for w in words},
+        labels=LABELS,
+        model_sha256="f" * 64,
+        model_name="test",
+        take_scores={w: list(unsure(w, 5)) for w in words},
+        bank=bank(),
+        voice_windows=[e for w in ("unknown", *words) for e in embed(w, WEARER, 5)],
+        **extra,  # type: ignore[arg-type]
+    )
+
+
+def test_the_wearers_unsure_words_are_lifted_over_the_threshold() -> None:
+    enrollment = wearer_enrollment()
+    for word in ("two", "three"):
+        adapted = enrollment.adapt_many(unsure(word, 20), embed(word, WEARER, 20))
+        assert np.mean(adapted.argmax(axis=1) == LABELS.index(word)) == 1.0
+        assert np.mean(adapted.max(axis=1) >= 0.7) >= 0.9
+        assert np.allclose(adapted.sum(axis=1), 1.0, atol=1e-5)
+
+
+def test_a_word_without_takes_keeps_the_general_model() -> None:
+    enrollment = wearer_enrollment(("two",))
+    assert "four" not in enrollment.words
+    scores = unsure("four", 10, 0.8)
+    adapted = enrollment.adapt_many(scores, embed("four", WEARER, 10))
+    four, unknown = LABELS.index("four"), LABELS.index("unknown")
+    # only an enrolled word's score is ever raised: four against unknown is the general model's
+    assert np.allclose(
+        adapted[:, four] / adapted[:, unknown], scores[:, four] / scores[:, unknown], rtol=1e-3
+    )
+
+
+def test_calibration_accepts_no_bank_window_more_often() -> None:
+    negatives = bank()
+    enrollment = fit(
+        {"two": list(embed("two", WEARER, 5))},
+        labels=LABELS,
+        model_sha256="f" * 64,
+        take_scores={"two": list(unsure("two", 5))},
+        bank=negatives,
+    )
+    before = (negatives.scores.argmax(1) == 2) & (negatives.scores.max(1) >= 0.7)
+    adapted = enrollment.adapt_many(negatives.scores, negatives.embeddings)
+    after = (adapted.argmax(1) == 2) & (adapted.max(1) >= 0.7)
+    assert after.sum() <= before.sum()
+    assert enrollment.info["calibration"]["two"]["accepted_by_model"] == int(before.sum())
+
+
+def test_the_payload_round_trips() -> None:
+    enrollment = wearer_enrollment()
+    again = Enrollment.from_payload(enrollment.to_payload())
+    scores, embeddings = unsure("two", 5), embed("two", WEARER, 5)
+    assert np.allclose(
+        again.adapt_many(scores, embeddings), enrollment.adapt_many(scores, embeddings), atol=1e-4
+    )
+    assert again.voice is not None and enrollment.voice is not None
+    assert again.voice.threshold == enrollment.voice.threshold
+    assert again.summary() == enrollment.summary()
+
+
+@pytest.mark.parametrize(
+    "mangle",
+    [
+        lambda p: p.pop("center"),
+        lambda p: p.update(version=99),
+        lambda p: p["words"].update(seven={"tau": 0.5, "takes": [[0.0] * DIM]}),
+        lambda p: p["words"]["two"].update(takes=[[0.0] * (DIM + 1)]),
+    ],
+)
+def test_a_payload_that_does_not_hold_together_is_refused(mangle: object) -> None:
+    payload = wearer_enrollment().to_payload()
+    mangle(payload)  # type: ignore[operator]
+    with pytest.raises(EnrollmentError):
+        Enrollment.from_payload(payload, "e.json")
+
+
+def test_fit_refuses_non_commands_and_nothing() -> None:
+    with pytest.raises(EnrollmentError, match="not one of the model's commands"):
+        fit({"seven": [np.zeros(DIM)]}, labels=LABELS, model_sha256="f" * 64)
+    with pytest.raises(EnrollmentError, match="no takes"):
+        fit({"two": []}, labels=LABELS, model_sha256="f" * 64)
+
+
+def voices(voice: np.ndarray, n: int) -> np.ndarray:
+    return np.stack([voice + RNG.normal(scale=0.4, size=DIM) for _ in range(n)]).astype(np.float32)
+
+
+def test_the_voice_profile_tells_the_wearer_from_others() -> None:
+    others = np.concatenate([voices(RNG.normal(size=DIM), 10) for _ in range(30)])
+    negatives = bank()
+    negatives = Negatives(negatives.embeddings, negatives.scores, others[: len(negatives)])
+    enrollment = fit(
+        {"two": list(embed("two", WEARER, 5))},
+        labels=LABELS,
+        model_sha256="f" * 64,
+        bank=negatives,
+        voice_windows=list(voices(WEARER, 10)),
+        voice_encoder="speaker-encoder",
+    )
+    voice = enrollment.voice
+    assert voice is not None and voice.encoder == "speaker-encoder"
+    own = np.array([voice.match(v) for v in voices(WEARER, 50)])
+    theirs = np.array([voice.match(v) for v in voices(RNG.normal(size=DIM), 50)])
+    assert np.mean(own >= voice.threshold) >= 0.95
+    assert np.mean(theirs >= voice.threshold) <= 0.1
+    with_model = wearer_enrollment()  # the model's own embedding as the voice: a profile all the same
+    assert with_model.voice is not None and with_model.voice.encoder == "model"
+
+
+def test_owner_only_rejects_another_voice_even_off() -> None:
+    decider = Decider(DecisionSettings(owner_only=True))
+    scores = {label: 0.0 for label in LABELS} | {"off": 0.95}
+    rejected = decider.decide(scores, 1.0, voice=(0.2, 0.6))
+    assert rejected.reason == "not_owner"  # type: ignore[union-attr]
+    accepted = decider.decide(scores, 3.0, voice=(0.8, 0.6))
+    assert accepted.word == "off" and not hasattr(accepted, "reason")
+    decider.owner_only = False
+    assert decider.step(scores, 5.0, voice=(0.2, 0.6)) is not None  # switched off at run time
+    decider.owner_only = True
+    assert decider.step(scores, 7.0, voice=None) is not None  # no profile: owner-only cannot judge
