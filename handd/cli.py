@@ -105,6 +105,30 @@ def _parser() -> argparse.ArgumentParser:
     stream.add_argument("--out", type=Path, default=Path("runs/stream"))
     stream.set_defaults(func=_eval_stream)
 
+    enroll_eval = eval_sub.add_parser(
+        "enroll", help="per test speaker: recall before/after enrollment, owner-only, voice-match EER"
+    )
+    enroll_eval.add_argument("folder", type=Path)
+    enroll_eval.add_argument("--model", type=Path, default=None)
+    enroll_eval.add_argument("--out", type=Path, default=Path("runs/enroll"))
+    enroll_eval.add_argument(
+        "--voice",
+        action="append",
+        choices=("model", "ge2e"),
+        default=None,
+        help="speaker encoders to measure (repeatable; ge2e needs resemblyzer and torch)",
+    )
+    enroll_eval.add_argument("--reps", type=int, default=3, help="draws of the enrollment takes")
+    enroll_eval.add_argument("--cache", type=Path, default=Path("cache"))
+    enroll_eval.add_argument(
+        "--write-bank",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="also write the calibration bank (validation speakers) here, e.g. models/kws.bank.npz",
+    )
+    enroll_eval.set_defaults(func=_eval_enroll)
+
     train = sub.add_parser("train", help="train a model on a Speech Commands-style folder (train extra)")
     train.add_argument("data", type=Path)
     train.add_argument("--arch", choices=("kws", "paper"), default="kws")
@@ -250,6 +274,15 @@ def _eval_stream(args: argparse.Namespace) -> int:
     from handd.learn import stream_eval
 
     return stream_eval.main(args.folder, args.config, args.minutes, args.split, args.seed, args.out)
+
+
+def _eval_enroll(args: argparse.Namespace) -> int:
+    from handd.learn import enroll_eval
+
+    encoders = tuple(dict.fromkeys(args.voice or ("model",)))
+    return enroll_eval.main(
+        args.folder, args.model, args.out, encoders, args.reps, args.cache, args.write_bank
+    )
 
 
 def _train(args: argparse.Namespace) -> int:

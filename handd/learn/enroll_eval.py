@@ -1,0 +1,435 @@
+"""`handd eval enroll DIR`: what enrollment does for each test speaker, and how well owner-only tells voices.
+
+Protocol (issue 15), on the test speakers of the speaker-disjoint split (`data.split_speakers`) only:
+
+- a speaker qualifies for k takes when they have at least k + 1 takes of some command word; they enrol on
+  k takes of each such word (drawn ``reps`` times with different seeds), plus up to ``free_clips`` of their
+  own other-word clips as the "free speech" a guided enrollment records;
+- owner recall: their other takes of the enrolled words, before (general model) and after (enrollment),
+  a take counting when its word is the top label at the decision threshold;
+- unknown accepted: every test clip of another word (everyone's, the owner's free-speech clips excepted)
+  accepted as a command, before and after;
+- owner-only: the voice profile from the enrollment takes and free speech, its threshold set on the bank
+  (`enrollment.VOICE_FALSE_ACCEPT`); other test speakers' command clips accepted with and without it, and
+  the owner's recall with it; the voice-match equal error rate (owner's held-out clips against every other
+  test speaker's clips), for each speaker encoder measured.
+
+The calibration bank is the validation speakers' clips (`write_bank` writes it beside the model, where the
+daemon finds it), so no number here comes from a speaker the enrollment was calibrated or tuned on.
+Speaker encoders: ``model`` (the keyword model's own embedding, what the daemon runs) and ``ge2e``
+(resemblyzer's GE2E d-vector, run with torch here, offline: not in the runtime).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from handd.errors import HanddError
+from handd.learn.data import COMMANDS, Clip, load_folder
+from handd.listen import wavfile
+from handd.listen.classifier import DEFAULT_MODEL, LABELS, Classifier
+from handd.listen.enrollment import Enrollment, Negatives, fit
+from handd.listen.wearer import BANK_FORMAT, bank_path
+
+UNKNOWN = LABELS.index("unknown")
+THRESHOLD = 0.7
+KS = (1, 3, 5)
+
+
+@dataclass
+class Table:
+    """Every clip of the chosen splits, with the model's scores and embeddings (and speaker vectors)."""
+
+    clips: list[Clip]
+    scores: npt.NDArray[np.float32]
+    embeddings: npt.NDArray[np.float32]
+    voices: dict[str, npt.NDArray[np.float32]]
+    """encoder name -> (n, d) speaker embeddings (``model`` is `embeddings`)."""
+
+    def labels(self) -> npt.NDArray[np.int64]:
+        return np.array([LABELS.index(c.label) for c in self.clips], np.int64)
+
+    def speakers(self) -> npt.NDArray[Any]:
+        return np.array([c.speaker for c in self.clips], object)
+
+
+def _cache_key(model: Classifier, clips: Sequence[Clip], what: str) -> str:
+    digest = hashlib.sha1()
+    digest.update(model.sha256.encode())
+    digest.update(what.encode())
+    for clip in clips:
+        digest.update(str(clip.path).encode())
+    return digest.hexdigest()[:16]
+
+
+def model_table(model: Classifier, clips: Sequence[Clip], cache: Path | None) -> tuple[Any, Any]:
+    """(scores, embeddings) of each clip as `handd classify` sees it (its loudest second)."""
+    path = cache / f"enroll-{_cache_key(model, clips, 'model')}.npz" if cache else None
+    if path is not None and path.is_file():
+        with np.load(path) as data:
+            return data["scores"], data["embeddings"]
+    scores, embeddings = [], []
+    for clip in clips:
+        prediction = model.classify(wavfile.one_second(wavfile.read(clip.path)))
+        assert prediction.embedding is not None
+        scores.append([prediction.scores[label] for label in LABELS])
+        embeddings.append(prediction.embedding)
+    out = np.asarray(scores, np.float32), np.asarray(embeddings, np.float32)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, scores=out[0], embeddings=out[1])
+    return out
+
+
+def ge2e_table(clips: Sequence[Clip], cache: Path | None, model: Classifier) -> npt.NDArray[np.float32]:
+    """resemblyzer's GE2E d-vector of each clip's loudest second (torch, offline)."""
+    path = cache / f"enroll-{_cache_key(model, clips, 'ge2e')}.npz" if cache else None
+    if path is not None and path.is_file():
+        with np.load(path) as data:
+            return np.asarray(data["voices"], np.float32)
+    import torch
+    from resemblyzer import VoiceEncoder, preprocess_wav
+
+    torch.set_num_threads(1)
+    encoder = VoiceEncoder("cpu", verbose=False)
+    voices = []
+    for clip in clips:
+        second = (wavfile.one_second(wavfile.read(clip.path)) / 32768.0).astype(np.float32)
+        trimmed = preprocess_wav(second, source_sr=16000)
+        voices.append(encoder.embed_utterance(trimmed if len(trimmed) >= 1600 else second))
+    out = np.asarray(voices, np.float32)
+    if path is not None:
+        np.savez(path, voices=out)
+    return out
+
+
+def build_table(
+    model: Classifier, clips: Sequence[Clip], cache: Path | None, encoders: Sequence[str]
+) -> Table:
+    scores, embeddings = model_table(model, clips, cache)
+    voices: dict[str, npt.NDArray[np.float32]] = {"model": embeddings}
+    if "ge2e" in encoders:
+        voices["ge2e"] = ge2e_table(clips, cache, model)
+    return Table(list(clips), scores, embeddings, voices)
+
+
+def write_bank(model: Classifier, table: Table, out: Path | None = None) -> Path:
+    """The calibration bank beside the model (float16: about 2 kB a clip)."""
+    path = out or bank_path(model.model_path)
+    np.savez_compressed(
+        path,
+        format=np.array(BANK_FORMAT),
+        model_sha256=np.array(model.sha256),
+        embeddings=table.embeddings.astype(np.float16),
+        scores=table.scores.astype(np.float16),
+        clips=np.array(len(table.clips)),
+    )
+    return path
+
+
+def _decide(probs: npt.NDArray[Any], threshold: float = THRESHOLD) -> npt.NDArray[np.int64]:
+    top = np.argmax(probs, axis=1)
+    confident = probs[np.arange(len(top)), top] >= threshold
+    return np.where(confident, top, UNKNOWN).astype(np.int64)
+
+
+def eer(own: npt.NDArray[Any], others: npt.NDArray[Any]) -> float:
+    """Equal error rate of a match score: owner windows should score high, others low."""
+    if not len(own) or not len(others):
+        return float("nan")
+    thresholds = np.unique(np.concatenate([own, others]))
+    miss = np.array([np.mean(own < t) for t in thresholds])
+    false = np.array([np.mean(others >= t) for t in thresholds])
+    i = int(np.argmin(np.abs(miss - false)))
+    return float((miss[i] + false[i]) / 2)
+
+
+def protocol(
+    test: Table,
+    bank: Table,
+    ks: Sequence[int] = KS,
+    reps: int = 3,
+    free_clips: int = 6,
+    threshold: float = THRESHOLD,
+) -> list[dict[str, Any]]:
+    """One row per (speaker, k, rep, voice encoder) with every measured figure."""
+    labels, speakers = test.labels(), test.speakers()
+    rows: list[dict[str, Any]] = []
+    commands = [LABELS.index(c) for c in COMMANDS]
+    for speaker in sorted(set(speakers)):
+        mine = speakers == speaker
+        for k in ks:
+            words = [w for w in commands if int(np.sum(mine & (labels == w))) >= k + 1]
+            if not words:
+                continue
+            for rep in range(reps):
+                rng = np.random.default_rng(1000 * k + rep)
+                enrol, held = [], []
+                for w in words:
+                    idx = np.flatnonzero(mine & (labels == w))
+                    rng.shuffle(idx)
+                    enrol += list(idx[:k])
+                    held += list(idx[k:])
+                own_other = np.flatnonzero(mine & (labels == UNKNOWN))
+                rng.shuffle(own_other)
+                free = own_other[:free_clips]
+                for encoder, voices in test.voices.items():
+                    rows.append(
+                        _one(
+                            test, bank, speaker, k, rep, encoder, voices, words, enrol, held, free, threshold
+                        )
+                    )
+    return rows
+
+
+def _one(
+    test: Table,
+    bank: Table,
+    speaker: str,
+    k: int,
+    rep: int,
+    encoder: str,
+    voices: npt.NDArray[np.float32],
+    words: list[int],
+    enrol: list[int],
+    held: list[int],
+    free: npt.NDArray[np.int64],
+    threshold: float,
+) -> dict[str, Any]:
+    labels, speakers = test.labels(), test.speakers()
+    e, p = test.embeddings, test.scores
+    takes = {LABELS[w]: [e[i] for i in enrol if labels[i] == w] for w in words}
+    take_scores = {LABELS[w]: [p[i] for i in enrol if labels[i] == w] for w in words}
+    negatives = Negatives(bank.embeddings, bank.scores, bank.voices.get(encoder))
+    enrollment: Enrollment = fit(
+        takes,
+        labels=LABELS,
+        model_sha256="eval",
+        threshold=threshold,
+        take_scores=take_scores,
+        other_speech=[e[i] for i in free],
+        other_scores=[p[i] for i in free],
+        bank=negatives,
+        voice_windows=[voices[i] for i in [*enrol, *free]],
+        voice_encoder=encoder,
+    )
+    held_idx = np.array(held)
+    unknown_idx = np.setdiff1d(np.flatnonzero(labels == UNKNOWN), free)
+    others = speakers != speaker
+    others_cmd = np.flatnonzero(others & (labels != UNKNOWN))
+    before_held = _decide(p[held_idx], threshold) == labels[held_idx]
+    after_p = enrollment.adapt_many(p[held_idx], e[held_idx])
+    after_held = _decide(after_p, threshold) == labels[held_idx]
+    unk_before = _decide(p[unknown_idx], threshold) != UNKNOWN
+    unk_after = _decide(enrollment.adapt_many(p[unknown_idx], e[unknown_idx]), threshold) != UNKNOWN
+    assert enrollment.voice is not None
+    voice = enrollment.voice
+    match = np.array([voice.match(v) for v in voices])
+    owner_pass = match >= voice.threshold
+    others_accepted = _decide(enrollment.adapt_many(p[others_cmd], e[others_cmd]), threshold) != UNKNOWN
+    mine_rest = np.setdiff1d(np.flatnonzero(~others), [*enrol, *free])
+    return {
+        "speaker": speaker,
+        "source": test.clips[held[0]].source,
+        "k": k,
+        "rep": rep,
+        "encoder": encoder,
+        "words": [LABELS[w] for w in words],
+        "held": len(held),
+        "recall_before": float(before_held.mean()),
+        "recall_after": float(after_held.mean()),
+        "recall_owner_only": float((after_held & owner_pass[held_idx]).mean()),
+        "unknown_before": float(unk_before.mean()),
+        "unknown_after": float(unk_after.mean()),
+        "others_commands": len(others_cmd),
+        "others_accepted": float(others_accepted.mean()),
+        "others_accepted_owner_only": float((others_accepted & owner_pass[others_cmd]).mean()),
+        "others_rejected_by_voice": float(1.0 - owner_pass[others_cmd][others_accepted].mean())
+        if others_accepted.any()
+        else float("nan"),
+        "voice_eer": eer(match[mine_rest], match[others]),
+        "voice_threshold": voice.threshold,
+        "fit_s": enrollment.info.get("fit_s", 0.0),
+    }
+
+
+def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per (k, encoder): take-weighted recalls, mean rates, speakers better / not worse."""
+    groups: dict[tuple[int, str], list[dict[str, Any]]] = defaultdict(list)
+    for row in rows:
+        groups[(row["k"], row["encoder"])].append(row)
+    out: dict[str, Any] = {}
+    for (k, encoder), members in sorted(groups.items()):
+        weights = np.array([m["held"] for m in members], float)
+
+        def weighted(key: str, members: list[dict[str, Any]] = members, weights: Any = weights) -> float:
+            return float(np.average([m[key] for m in members], weights=weights))
+
+        def mean(key: str, members: list[dict[str, Any]] = members) -> float:
+            values = [m[key] for m in members if m[key] == m[key]]
+            return float(np.mean(values)) if values else float("nan")
+
+        per_speaker: dict[str, list[tuple[float, float]]] = defaultdict(list)
+        for m in members:
+            per_speaker[m["speaker"]].append((m["recall_before"], m["recall_after"]))
+        means = {s: np.mean(v, axis=0) for s, v in per_speaker.items()}
+        improvable = [s for s, (b, _a) in means.items() if b < 1.0]
+        out[f"k={k} {encoder}"] = {
+            "speakers": len(per_speaker),
+            "held_takes": int(weights.sum() / max(1, len({m["rep"] for m in members}))),
+            "recall_before": weighted("recall_before"),
+            "recall_after": weighted("recall_after"),
+            "recall_owner_only": weighted("recall_owner_only"),
+            "unknown_before": mean("unknown_before"),
+            "unknown_after": mean("unknown_after"),
+            "others_accepted": mean("others_accepted"),
+            "others_accepted_owner_only": mean("others_accepted_owner_only"),
+            "others_rejected_by_voice": mean("others_rejected_by_voice"),
+            "voice_eer": mean("voice_eer"),
+            "speakers_better": sum(1 for s in improvable if means[s][1] > means[s][0]),
+            "speakers_improvable": len(improvable),
+            "speakers_worse": sum(1 for s, (b, a) in means.items() if a < b),
+            "fit_s": mean("fit_s"),
+        }
+    return out
+
+
+def _pct(x: float) -> str:
+    return "-" if x != x else f"{100 * x:.1f} %"
+
+
+def markdown(summary: dict[str, Any], qualifying: dict[int, int], title: str) -> str:
+    lines = [f"# Enrollment evaluation: {title}", ""]
+    lines.append(
+        "Qualifying test speakers per k: " + ", ".join(f"k={k}: {n}" for k, n in sorted(qualifying.items()))
+    )
+    lines += [
+        "",
+        "| k, voice encoder | speakers | owner recall before | after | owner-only | unknown accepted "
+        "before | after | others' commands accepted | with owner-only | rejected by voice | voice EER |"
+        " better / improvable (worse) |",
+        "|---" * 13 + "|",
+    ]
+    for key, s in summary.items():
+        cells = [
+            key,
+            str(s["speakers"]),
+            _pct(s["recall_before"]),
+            _pct(s["recall_after"]),
+            _pct(s["recall_owner_only"]),
+            _pct(s["unknown_before"]),
+            _pct(s["unknown_after"]),
+            _pct(s["others_accepted"]),
+            _pct(s["others_accepted_owner_only"]),
+            _pct(s["others_rejected_by_voice"]),
+            _pct(s["voice_eer"]),
+            f"{s['speakers_better']} / {s['speakers_improvable']} ({s['speakers_worse']})",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plots(rows: list[dict[str, Any]], test: Table, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    model_rows = [r for r in rows if r["encoder"] == "model"]
+    for k, marker in zip(KS, "o^s", strict=True):
+        per: dict[str, list[tuple[float, float]]] = defaultdict(list)
+        for r in model_rows:
+            if r["k"] == k:
+                per[r["speaker"]].append((r["recall_before"], r["recall_after"]))
+        if per:
+            points = np.array([np.mean(v, axis=0) for v in per.values()])
+            axes[0].scatter(points[:, 0], points[:, 1], marker=marker, label=f"k={k}", alpha=0.7)
+    axes[0].plot([0, 1], [0, 1], color="grey", lw=0.8)
+    axes[0].set(xlabel="owner recall, general model", ylabel="owner recall, enrolled", title="per speaker")
+    axes[0].legend()
+    summary = summarize(rows)
+    ks = sorted({r["k"] for r in model_rows})
+    before = [summary[f"k={k} model"]["recall_before"] for k in ks]
+    after = [summary[f"k={k} model"]["recall_after"] for k in ks]
+    unk_b = [summary[f"k={k} model"]["unknown_before"] for k in ks]
+    unk_a = [summary[f"k={k} model"]["unknown_after"] for k in ks]
+    axes[1].plot(ks, before, "o--", label="recall, general")
+    axes[1].plot(ks, after, "o-", label="recall, enrolled")
+    twin = axes[1].twinx()
+    twin.plot(ks, unk_b, "x--", color="red", label="unknown accepted, general")
+    twin.plot(ks, unk_a, "x-", color="darkred", label="unknown accepted, enrolled")
+    twin.set_ylabel("unknown accepted")
+    axes[1].set(xlabel="takes per word (k)", ylabel="owner recall", title="all qualifying test speakers")
+    axes[1].legend(loc="lower left", fontsize=8)
+    twin.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    path = out / "enroll_recall.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    written.append(path)
+
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    for encoder in test.voices:
+        values = [
+            r["voice_eer"] for r in rows if r["encoder"] == encoder and r["voice_eer"] == r["voice_eer"]
+        ]
+        ax.hist(values, bins=20, range=(0, 0.6), alpha=0.6, label=f"{encoder} (mean {np.mean(values):.1%})")
+    ax.set(xlabel="voice-match equal error rate per enrollment", ylabel="enrollments", title="owner-only")
+    ax.legend()
+    fig.tight_layout()
+    path = out / "enroll_voice_eer.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    written.append(path)
+    return written
+
+
+def main(
+    folder: Path,
+    model_path: Path | None,
+    out: Path,
+    encoders: Sequence[str] = ("model",),
+    reps: int = 3,
+    cache: Path | None = Path("cache"),
+    bank_out: Path | None = None,
+) -> int:
+    try:
+        model = Classifier.load(model_path or DEFAULT_MODEL, embedding=True)
+        data = load_folder(folder)
+    except HanddError as error:
+        print(f"handd eval enroll: {error}", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    test = build_table(model, data.select("test"), cache, encoders)
+    bank = build_table(model, data.select("val"), cache, encoders)
+    if bank_out is not None:
+        print(f"bank: {write_bank(model, bank, bank_out)}", file=sys.stderr)
+    rows = protocol(test, bank, reps=reps)
+    labels, speakers = test.labels(), test.speakers()
+    qualifying = {
+        k: sum(
+            1
+            for s in set(speakers)
+            if any(int(np.sum((speakers == s) & (labels == LABELS.index(c)))) >= k + 1 for c in COMMANDS)
+        )
+        for k in KS
+    }
+    summary = summarize(rows)
+    (out / "enroll_rows.json").write_text(json.dumps(rows, indent=1))
+    (out / "enroll_summary.json").write_text(json.dumps({"qualifying": qualifying, **summary}, indent=1))
+    (out / "ENROLL.md").write_text(markdown(summary, qualifying, f"{model.model_path.name}, test speakers"))
+    plots(rows, test, out)
+    print(markdown(summary, qualifying, model.model_path.name))
+    return 0

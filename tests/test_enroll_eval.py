@@ -1,0 +1,55 @@
+"""`handd eval enroll`'s protocol on a synthetic table (the real run: docs/ENROLL.md)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from handd.learn.data import Clip
+from handd.learn.enroll_eval import Table, eer, markdown, protocol, summarize
+from handd.listen.classifier import LABELS
+
+RNG = np.random.default_rng(3)
+DIM = 24
+WORDS = {label: RNG.normal(size=DIM) for label in LABELS}
+
+
+def table(speakers: dict[str, dict[str, int]]) -> Table:
+    clips, scores, embeddings = [], [], []
+    for speaker, counts in speakers.items():
+        voice = RNG.normal(size=DIM) * 0.5
+        for word, n in counts.items():
+            for i in range(n):
+                clips.append(Clip(Path(f"{speaker}/{word}/{i}.wav"), word, word, "synth", speaker))
+                p = np.full(len(LABELS), 0.4 / (len(LABELS) - 1), np.float32)
+                p[LABELS.index(word)] = 0.6
+                scores.append(p)
+                embeddings.append(WORDS[word] + voice + RNG.normal(scale=0.3, size=DIM))
+    e = np.asarray(embeddings, np.float32)
+    return Table(clips, np.asarray(scores, np.float32), e, {"model": e})
+
+
+def test_eer_is_zero_for_separated_scores_and_half_for_equal_ones() -> None:
+    assert eer(np.array([0.9, 0.8]), np.array([0.1, 0.2])) == 0.0
+    assert eer(np.array([0.5, 0.5]), np.array([0.5, 0.5])) == 0.5
+
+
+def test_the_protocol_enrols_qualifying_speakers_only() -> None:
+    test = table({"a": {"two": 7, "three": 7, "unknown": 8}, "b": {"two": 2, "unknown": 5}, "c": {"on": 4}})
+    bank = table({"v": {"two": 5, "unknown": 10}})
+    rows = protocol(test, bank, ks=(1, 3, 5), reps=2)
+    assert {(r["speaker"], r["k"]) for r in rows} == {
+        ("a", 1),
+        ("a", 3),
+        ("a", 5),
+        ("b", 1),
+        ("c", 1),
+        ("c", 3),
+    }
+    five = [r for r in rows if r["k"] == 5]
+    assert all(r["held"] == 4 and r["words"] == ["two", "three"] for r in five)
+    summary = summarize(rows)
+    assert summary["k=5 model"]["speakers"] == 1
+    assert summary["k=5 model"]["recall_after"] >= summary["k=5 model"]["recall_before"]
+    assert "| k=5 model | 1 |" in markdown(summary, {1: 3, 3: 2, 5: 1}, "synthetic")
