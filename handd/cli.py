@@ -71,6 +71,7 @@ def _parser() -> argparse.ArgumentParser:
     classify.add_argument(
         "--enrollment", type=Path, default=None, help="apply this enrollment (handd enroll, handctl enroll)"
     )
+    classify.add_argument("--speaker-model", type=Path, default=None, help="for the enrollment's voice match")
     classify.set_defaults(func=_classify)
 
     enroll = sub.add_parser(
@@ -82,6 +83,12 @@ def _parser() -> argparse.ArgumentParser:
     enroll.add_argument("--model", type=Path, default=None)
     enroll.add_argument(
         "--threshold", type=float, default=0.7, help="the decision threshold to calibrate for (default 0.7)"
+    )
+    enroll.add_argument(
+        "--speaker-model",
+        type=Path,
+        default=None,
+        help="speaker encoder for the voice profile (default models/ge2e.tflite; '' for the model's own)",
     )
     enroll.set_defaults(func=_enroll)
 
@@ -202,13 +209,16 @@ def _classify(args: argparse.Namespace) -> int:
     from handd.listen import enroll_store, wavfile
     from handd.listen.classifier import DEFAULT_MODEL, Classifier
     from handd.listen.enrollment import Enrollment
+    from handd.listen.speaker import DEFAULT_SPEAKER_MODEL, SpeakerEncoder
 
-    enrollment = None
+    enrollment, speaker = None, None
     try:
         model = Classifier.load(args.model or DEFAULT_MODEL, embedding=args.enrollment is not None)
         if args.enrollment is not None:
             payload = enroll_store.load(args.enrollment, model.sha256)
             enrollment = Enrollment.from_payload(payload, str(args.enrollment))
+            if enrollment.voice is not None and enrollment.voice.encoder != "model":
+                speaker = SpeakerEncoder.load(args.speaker_model or DEFAULT_SPEAKER_MODEL)
     except (ModelError, EnrollmentError) as error:
         print(f"handd classify: {error}", file=sys.stderr)
         return 2
@@ -232,10 +242,12 @@ def _classify(args: argparse.Namespace) -> int:
             label = max(scores, key=lambda name: scores[name])
             record.update(label=label, confidence=scores[label], scores=scores)
             record["general"] = {"label": prediction.label, "confidence": round(prediction.confidence, 4)}
-            if enrollment.voice is not None and enrollment.voice.encoder == "model":
-                match = enrollment.voice.match(prediction.embedding)
+            voice = enrollment.voice
+            if voice is not None and (voice.encoder == "model" or speaker is not None):
+                vector = prediction.embedding if speaker is None else speaker.embed(samples)
+                match = voice.match(vector)
                 record["voice_match"] = round(match, 4)
-                record["owner"] = match >= enrollment.voice.threshold
+                record["owner"] = match >= voice.threshold
         print(json.dumps(record), flush=True)
     return 1 if failures else 0
 
@@ -244,14 +256,17 @@ def _enroll(args: argparse.Namespace) -> int:
     from handd.errors import AudioError, EnrollmentError, ModelError
     from handd.listen import enroll_store
     from handd.listen.classifier import DEFAULT_MODEL, Classifier
+    from handd.listen.speaker import DEFAULT_SPEAKER_MODEL, SpeakerEncoder
     from handd.listen.wearer import enroll_files
 
     try:
         model = Classifier.load(args.model or DEFAULT_MODEL, embedding=True)
+        speaker_path = DEFAULT_SPEAKER_MODEL if args.speaker_model is None else args.speaker_model
+        speaker = SpeakerEncoder.load(speaker_path) if str(speaker_path) not in ("", ".") else None
         missing = [str(path) for path in args.inputs if not path.exists()]
         if missing:
             raise AudioError(missing[0], "no such file or folder")
-        enrollment, used = enroll_files(list(args.inputs), model, args.threshold)
+        enrollment, used = enroll_files(list(args.inputs), model, args.threshold, speaker)
         enroll_store.save(args.out, enrollment.to_payload())
     except (ModelError, EnrollmentError, AudioError) as error:
         print(f"handd enroll: {error}", file=sys.stderr)

@@ -21,6 +21,7 @@ from handd.listen.capture import CaptureSettings
 from handd.listen.classifier import DEFAULT_MODEL
 from handd.listen.decision import DecisionSettings
 from handd.listen.enroll_session import EnrollSettings
+from handd.listen.speaker import DEFAULT_SPEAKER_MODEL
 from handd.listen.trigger import TriggerSettings
 from handd.ops.control import ControlSettings
 from handd.settings import build, setting
@@ -52,6 +53,11 @@ class ModelConfig:
     xnnpack: bool = setting(
         True,
         "use the XNNPACK delegate (3x faster for the shipped kws int8 model, slower for paper: see bench)",
+    )
+    speaker_path: str = setting(
+        str(DEFAULT_SPEAKER_MODEL),
+        "the speaker encoder owner-only matches voices with (GE2E from resemblyzer, converted to TFLite; "
+        "its .json beside it); empty: the keyword model's own embedding (much weaker, docs/ENROLL.md)",
     )
 
 
@@ -140,6 +146,8 @@ def _resolve_paths(config: Config, base: Path) -> Config:
         return str(base / value) if value and not Path(value).is_absolute() else value
 
     audio = dataclasses.replace(config.audio, wav_path=absolute(config.audio.wav_path))
-    model = dataclasses.replace(config.model, path=absolute(config.model.path))
+    model = dataclasses.replace(
+        config.model, path=absolute(config.model.path), speaker_path=absolute(config.model.speaker_path)
+    )
     decision = dataclasses.replace(config.decision, enrollment=absolute(config.decision.enrollment))
     return dataclasses.replace(config, audio=audio, model=model, decision=decision)

@@ -15,7 +15,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -30,8 +30,9 @@ from handd.hand.gestures import GestureMachine
 from handd.hand.ltc2605 import FakeLTC2605, I2CBus, SMBusI2C
 from handd.listen.capture import AudioSource, PyAudioSource, WavSource
 from handd.listen.classifier import Classifier
-from handd.listen.decision import Accepted, Decider
+from handd.listen.decision import Accepted, Decider, DecisionSettings
 from handd.listen.features import SAMPLE_RATE
+from handd.listen.speaker import SpeakerEncoder
 from handd.listen.trigger import Trigger, Window
 from handd.listen.wearer import Wearer
 from handd.ops import unit
@@ -97,7 +98,8 @@ class Pipeline:
             except ModelError as error:
                 emit({"event": "model_error", **error.context()})
                 return EXIT_CONFIG
-            wearer = Wearer(config.decision, config.enroll, model, emit)
+            speaker = await asyncio.to_thread(_load_speaker, config, emit)
+            wearer = Wearer(config.decision, config.enroll, model, emit, speaker)
             await asyncio.to_thread(wearer.load)
             hand = Hand(
                 GestureMachine(config.gestures),
@@ -185,7 +187,9 @@ class Pipeline:
         ):
             return  # a guided enrollment's take: it never reaches the hand
         scores = wearer.adapt(prediction)
-        voice = wearer.voice(prediction)
+        voice = None
+        if wearer.owner_only and _candidate(scores, self.config.decision):
+            voice = await asyncio.to_thread(wearer.voice, prediction, window.samples)
         decider.owner_only = wearer.owner_only
         outcome = decider.decide(scores, now, voice)
         compute_s = time.perf_counter() - started
@@ -286,6 +290,26 @@ class Controls:
             state = self.hand.gestures.state
         if state == "armed":
             self.hand.request("disarm", {})
+
+
+def _candidate(scores: Mapping[str, float], settings: DecisionSettings) -> bool:
+    """Whether the window could become a command: only then is the speaker encoder worth running."""
+    if not scores:
+        return False
+    word = max(scores, key=lambda label: scores[label])
+    return word != settings.unknown_label and scores[word] >= settings.threshold_for(word)
+
+
+def _load_speaker(config: Config, emit: logs.Emitter) -> SpeakerEncoder | None:
+    """The speaker encoder for owner-only, when an enrollment is configured; None (recorded) without."""
+    path = config.model.speaker_path
+    if not config.decision.enrollment or not path:
+        return None
+    try:
+        return SpeakerEncoder.load(path, config.model.threads)
+    except ModelError as error:
+        emit({"event": "speaker_model_refused", **error.context()})
+        return None
 
 
 def _load_model(config: Config, emit: logs.Emitter) -> Classifier:

@@ -16,8 +16,9 @@ Protocol (issue 15), on the test speakers of the speaker-disjoint split (`data.s
 
 The calibration bank is the validation speakers' clips (`write_bank` writes it beside the model, where the
 daemon finds it), so no number here comes from a speaker the enrollment was calibrated or tuned on.
-Speaker encoders: ``model`` (the keyword model's own embedding, what the daemon runs) and ``ge2e``
-(resemblyzer's GE2E d-vector, run with torch here, offline: not in the runtime).
+Speaker encoders: ``model`` (the keyword model's own embedding) and ``ge2e`` (resemblyzer's GE2E d-vector
+converted to TFLite, `handd.listen.speaker`, exactly as the daemon runs it; its bank voices are a seeded
+subset of the validation clips).
 """
 
 from __future__ import annotations
@@ -92,40 +93,52 @@ def model_table(model: Classifier, clips: Sequence[Clip], cache: Path | None) ->
 
 
 def ge2e_table(clips: Sequence[Clip], cache: Path | None, model: Classifier) -> npt.NDArray[np.float32]:
-    """resemblyzer's GE2E d-vector of each clip's loudest second (torch, offline)."""
-    path = cache / f"enroll-{_cache_key(model, clips, 'ge2e')}.npz" if cache else None
+    """The converted GE2E encoder's voice vector of each clip's loudest second, as the daemon computes it."""
+    from handd.listen.speaker import SpeakerEncoder
+
+    encoder = SpeakerEncoder.load()
+    path = cache / f"enroll-{_cache_key(model, clips, encoder.tag)}.npz" if cache else None
     if path is not None and path.is_file():
         with np.load(path) as data:
             return np.asarray(data["voices"], np.float32)
-    import torch
-    from resemblyzer import VoiceEncoder, preprocess_wav
-
-    torch.set_num_threads(1)
-    encoder = VoiceEncoder("cpu", verbose=False)
-    voices = []
-    for clip in clips:
-        second = (wavfile.one_second(wavfile.read(clip.path)) / 32768.0).astype(np.float32)
-        trimmed = preprocess_wav(second, source_sr=16000)
-        voices.append(encoder.embed_utterance(trimmed if len(trimmed) >= 1600 else second))
-    out = np.asarray(voices, np.float32)
+    out = np.asarray(
+        [encoder.embed(wavfile.one_second(wavfile.read(clip.path))) for clip in clips], np.float32
+    )
     if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
         np.savez(path, voices=out)
     return out
 
 
 def build_table(
-    model: Classifier, clips: Sequence[Clip], cache: Path | None, encoders: Sequence[str]
+    model: Classifier,
+    clips: Sequence[Clip],
+    cache: Path | None,
+    encoders: Sequence[str],
+    voice_clips: int | None = None,
 ) -> Table:
+    """The table; with ``voice_clips``, speaker-encoder vectors for a seeded subset of that many clips only
+    (enough for a bank's threshold, at a fraction of the encoder's time)."""
     scores, embeddings = model_table(model, clips, cache)
     voices: dict[str, npt.NDArray[np.float32]] = {"model": embeddings}
     if "ge2e" in encoders:
-        voices["ge2e"] = ge2e_table(clips, cache, model)
+        chosen = list(clips)
+        if voice_clips is not None and voice_clips < len(chosen):
+            order = np.random.default_rng(0).permutation(len(chosen))[:voice_clips]
+            chosen = [chosen[i] for i in sorted(order)]
+        voices["ge2e"] = ge2e_table(chosen, cache, model)
     return Table(list(clips), scores, embeddings, voices)
 
 
 def write_bank(model: Classifier, table: Table, out: Path | None = None) -> Path:
     """The calibration bank beside the model (float16: about 2 kB a clip)."""
     path = out or bank_path(model.model_path)
+    extra: dict[str, Any] = {}
+    if "ge2e" in table.voices:
+        from handd.listen.speaker import SpeakerEncoder
+
+        extra["speakers"] = table.voices["ge2e"].astype(np.float16)
+        extra["speakers_encoder"] = np.array(SpeakerEncoder.load().tag)
     np.savez_compressed(
         path,
         format=np.array(BANK_FORMAT),
@@ -133,6 +146,7 @@ def write_bank(model: Classifier, table: Table, out: Path | None = None) -> Path
         embeddings=table.embeddings.astype(np.float16),
         scores=table.scores.astype(np.float16),
         clips=np.array(len(table.clips)),
+        **extra,
     )
     return path
 
@@ -404,6 +418,7 @@ def main(
     reps: int = 3,
     cache: Path | None = Path("cache"),
     bank_out: Path | None = None,
+    bank_voices: int = 300,
 ) -> int:
     try:
         model = Classifier.load(model_path or DEFAULT_MODEL, embedding=True)
@@ -413,7 +428,7 @@ def main(
         return 2
     out.mkdir(parents=True, exist_ok=True)
     test = build_table(model, data.select("test"), cache, encoders)
-    bank = build_table(model, data.select("val"), cache, encoders)
+    bank = build_table(model, data.select("val"), cache, encoders, voice_clips=bank_voices)
     if bank_out is not None:
         print(f"bank: {write_bank(model, bank, bank_out)}", file=sys.stderr)
     rows = protocol(test, bank, reps=reps)

@@ -231,7 +231,11 @@ class Classifier:
         self.timings = Timings(t1 - t0, t2 - t1, time.perf_counter() - t2)
         return probs
 
-    def last_embedding(self) -> npt.NDArray[np.float32] | None:
+    @property
+    def has_embedding(self) -> bool:
+        return self.embedding_tensor is not None
+
+    def read_embedding(self) -> npt.NDArray[np.float32] | None:
         """The embedding of the feature the last `scores` call classified (None without ``embedding``)."""
         if self.embedding_tensor is None or self.embedding_quant is None:
             return None
@@ -249,7 +253,7 @@ class Classifier:
             confidence=float(probs[best]),
             scores={label: round(float(p), 4) for label, p in zip(self.labels, probs, strict=True)},
             invoke_s=self.timings.invoke_s,
-            embedding=self.last_embedding(),
+            embedding=self.read_embedding(),
         )
 
     def classify(self, samples: npt.NDArray[Any], rate: int = features.SAMPLE_RATE) -> Prediction:

@@ -37,7 +37,9 @@ BOOST = 10.0
 TAU_GRID: tuple[float, ...] = tuple(round(0.2 + 0.025 * i, 3) for i in range(33))  # 0.2 .. 1.0
 SCORE_FLOOR = 1e-4
 VOICE_FALSE_ACCEPT = 0.05
-"""Owner-only's voice threshold is set where this share of the bank's other voices would pass."""
+"""Owner-only's voice threshold is set where this share of the bank's other voices would pass ..."""
+OWNER_MISS = 0.02
+"""... unless that would reject more than this share of the wearer's own enrollment windows."""
 
 
 def _normalize(x: npt.NDArray[Any]) -> FloatArray:
@@ -344,12 +346,16 @@ def _voice_profile(windows: FloatArray, encoder: str, bank: Negatives | None) ->
     own = _normalize(shifted)
     centroid = _normalize(own.mean(axis=0))
     profile = VoiceProfile(encoder, centroid, 0.0, len(own), center)
+    # The wearer first: the threshold never rejects more than OWNER_MISS of the wearer's own windows (each
+    # matched against the centroid of the others, leave-one-out); within that, it lets VOICE_FALSE_ACCEPT
+    # of the bank's other voices through.
+    own_floor = -1.0
+    if len(own) > 1:
+        loo = [float(own[i] @ _normalize(np.delete(own, i, axis=0).mean(axis=0))) for i in range(len(own))]
+        own_floor = float(np.quantile(loo, OWNER_MISS))
     if others is not None and len(others):
         matches = np.array([profile.match(other) for other in others])
-        threshold = float(np.quantile(matches, 1.0 - VOICE_FALSE_ACCEPT))
-    elif len(own) > 1:  # leave-one-out: the lowest match of a wearer window to the others' centroid
-        loo = [float(own[i] @ _normalize(np.delete(own, i, axis=0).mean(axis=0))) for i in range(len(own))]
-        threshold = min(loo)
+        threshold = min(float(np.quantile(matches, 1.0 - VOICE_FALSE_ACCEPT)), own_floor)
     else:
-        threshold = 0.0
+        threshold = own_floor
     return dataclasses.replace(profile, threshold=round(threshold, 4))

@@ -26,6 +26,7 @@ from handd.listen.classifier import Classifier, Prediction
 from handd.listen.decision import DecisionSettings
 from handd.listen.enroll_session import EnrollSettings, GuidedSession
 from handd.listen.enrollment import Enrollment, Negatives, fit
+from handd.listen.speaker import SpeakerEncoder
 
 Record = dict[str, Any]
 BANK_FORMAT = "handd-enroll-bank/1"
@@ -36,8 +37,9 @@ def bank_path(model_path: str | Path) -> Path:
     return Path(model_path).with_suffix(".bank.npz")
 
 
-def load_bank(model: Classifier) -> Negatives | None:
-    """The model's bank of other speakers' windows (embeddings, scores), if it ships one for this model."""
+def load_bank(model: Classifier, speaker: SpeakerEncoder | None = None) -> Negatives | None:
+    """The model's bank of other speakers' windows (embeddings, scores), if it ships one for this model;
+    with the voices of a subset of them when they were made with ``speaker``."""
     path = bank_path(model.model_path)
     if not path.is_file():
         return None
@@ -45,7 +47,13 @@ def load_bank(model: Classifier) -> Negatives | None:
         with np.load(path, allow_pickle=False) as data:
             if str(data["format"]) != BANK_FORMAT or str(data["model_sha256"]) != model.sha256:
                 return None
-            speakers = data["speakers"].astype(np.float32) if "speakers" in data.files else None
+            speakers = None
+            if (
+                speaker is not None
+                and "speakers" in data.files
+                and str(data["speakers_encoder"]) == speaker.tag
+            ):
+                speakers = data["speakers"].astype(np.float32)
             return Negatives(
                 data["embeddings"].astype(np.float32), data["scores"].astype(np.float32), speakers
             )
@@ -54,7 +62,11 @@ def load_bank(model: Classifier) -> Negatives | None:
 
 
 def fit_session(
-    session: GuidedSession, model: Classifier, threshold: float, bank: Negatives | None
+    session: GuidedSession,
+    model: Classifier,
+    threshold: float,
+    bank: Negatives | None,
+    speaker: SpeakerEncoder | None = None,
 ) -> Enrollment:
     """The enrollment a finished guided session makes."""
     takes: dict[str, list[npt.NDArray[np.float32]]] = {}
@@ -63,6 +75,9 @@ def fit_session(
         takes.setdefault(take.word, []).append(take.embedding)
         take_scores.setdefault(take.word, []).append(take.scores)
     free = [take.embedding for take in session.free_speech]
+    voices = [take.embedding for take in session.takes] + free
+    if speaker is not None:
+        voices = [speaker.embed(take.samples) for take in [*session.takes, *session.free_speech]]
     return fit(
         takes,
         labels=model.labels,
@@ -73,7 +88,8 @@ def fit_session(
         other_speech=free,
         other_scores=[take.scores for take in session.free_speech],
         bank=bank,
-        voice_windows=[take.embedding for take in session.takes] + free,
+        voice_windows=voices,
+        voice_encoder=speaker.tag if speaker is not None else "model",
     )
 
 
@@ -86,8 +102,10 @@ class Wearer:
         enroll: EnrollSettings,
         model: Classifier,
         emit: Callable[[Record], None],
+        speaker: SpeakerEncoder | None = None,
     ) -> None:
         self.settings = settings
+        self.speaker = speaker
         self.enroll_settings = enroll
         self.model = model
         self.emit = emit
@@ -95,7 +113,7 @@ class Wearer:
         self.active: Enrollment | None = None
         self.problem: str | None = None
         self.session: GuidedSession | None = None
-        self.bank = load_bank(model) if model.embedding_tensor is not None else None
+        self.bank = load_bank(model, speaker) if model.has_embedding else None
         self.owner_only = settings.owner_only
 
     # -- start-up
@@ -112,8 +130,14 @@ class Wearer:
             self.emit({"event": "enrollment_refused", **error.context()})
             return
         self.emit({"event": "enrollment_loaded", "file": str(self.path), **self.active.summary()})
-        if self.owner_only and self.active.voice is None:
-            self.emit({"event": "owner_only_unavailable", "why": "the enrollment has no voice profile"})
+        if self.owner_only and not self.voice_available:
+            self.emit({"event": "owner_only_unavailable", "why": self._voice_problem()})
+
+    def _voice_problem(self) -> str:
+        voice = self.active.voice if self.active is not None else None
+        if voice is None:
+            return "no enrollment with a voice profile"
+        return f"the voice profile was made with {voice.encoder}, which is not loaded"
 
     # -- every window
 
@@ -122,21 +146,33 @@ class Wearer:
             return prediction.scores
         return self.active.adapt_scores(prediction.scores, prediction.embedding)
 
-    def voice(self, prediction: Prediction) -> tuple[float, float] | None:
-        """(match, threshold) of the window's voice against the wearer's, when there is a profile."""
+    @property
+    def voice_available(self) -> bool:
+        """Whether the active enrollment's voice profile can be matched (its encoder is the one loaded)."""
+        voice = self.active.voice if self.active is not None else None
+        if voice is None:
+            return False
+        return voice.encoder == "model" or (self.speaker is not None and voice.encoder == self.speaker.tag)
+
+    def voice(self, prediction: Prediction, samples: npt.NDArray[Any]) -> tuple[float, float] | None:
+        """(match, threshold) of the window's voice against the wearer's, when there is a profile
+        (the speaker encoder's ~0.1-1 s: call it in a thread, and only when owner-only needs it)."""
         active = self.active
-        if active is None or active.voice is None or prediction.embedding is None:
+        if active is None or active.voice is None or not self.voice_available:
             return None
-        if active.voice.encoder != "model":
-            return None  # a speaker encoder the daemon does not run
-        return active.voice.match(prediction.embedding), active.voice.threshold
+        if active.voice.encoder == "model":
+            if prediction.embedding is None:
+                return None
+            return active.voice.match(prediction.embedding), active.voice.threshold
+        assert self.speaker is not None
+        return active.voice.match(self.speaker.embed(samples)), active.voice.threshold
 
     # -- control requests
 
     def status(self) -> Record:
         owner = "on" if self.owner_only else "off"
-        if self.owner_only and (self.active is None or self.active.voice is None):
-            owner = "on (unavailable: no voice profile)"
+        if self.owner_only and not self.voice_available:
+            owner = f"on (unavailable: {self._voice_problem()})"
         status: Record = {
             "active": self.active is not None,
             "file": str(self.path) if self.path else None,
@@ -162,7 +198,7 @@ class Wearer:
     def start(self, args: Mapping[str, Any], now: float) -> Record:
         if self.path is None:
             raise ControlError("refused", "no enrollment file is configured (decision.enrollment)")
-        if self.model.embedding_tensor is None:
+        if not self.model.has_embedding:
             raise ControlError("refused", "the model exposes no embedding to enroll on")
         if self.session is not None:
             raise ControlError("refused", "an enrollment is already running")
@@ -248,7 +284,7 @@ class Wearer:
         try:
             if not session.takes:
                 raise EnrollmentError(str(self.path), "no take was kept: nothing to enroll")
-            enrollment = fit_session(session, self.model, self.settings.threshold, self.bank)
+            enrollment = fit_session(session, self.model, self.settings.threshold, self.bank, self.speaker)
             enroll_store.save(self.path, enrollment.to_payload())
         except EnrollmentError as error:
             self.session = None
@@ -315,7 +351,7 @@ def speech_windows(
 
 
 def enroll_files(
-    paths: list[Path], model: Classifier, threshold: float = 0.7
+    paths: list[Path], model: Classifier, threshold: float = 0.7, speaker: SpeakerEncoder | None = None
 ) -> tuple[Enrollment, dict[str, list[str]]]:
     """An enrollment from recordings (see `label_of_file`); raises `AudioError` for an unreadable one."""
     from handd.listen import wavfile
@@ -324,6 +360,7 @@ def enroll_files(
     take_scores: dict[str, list[npt.NDArray[np.float32]]] = {}
     other: list[npt.NDArray[np.float32]] = []
     other_scores: list[npt.NDArray[np.float32]] = []
+    voices: list[npt.NDArray[np.float32]] = []
     used: dict[str, list[str]] = {}
     for path in recordings(paths):
         samples = wavfile.read(path)
@@ -333,6 +370,7 @@ def enroll_files(
             prediction = model.classify(window)
             assert prediction.embedding is not None
             scores = np.array([prediction.scores[label] for label in model.labels], np.float32)
+            voices.append(speaker.embed(window) if speaker is not None else prediction.embedding)
             if word:
                 takes.setdefault(word, []).append(prediction.embedding)
                 take_scores.setdefault(word, []).append(scores)
@@ -344,7 +382,6 @@ def enroll_files(
         raise EnrollmentError(
             "enrollment", "no recording of a command word (name a folder or file after the word)"
         )
-    voice = [e for embeddings in takes.values() for e in embeddings] + other
     enrollment = fit(
         takes,
         labels=model.labels,
@@ -354,7 +391,8 @@ def enroll_files(
         take_scores=take_scores,
         other_speech=other,
         other_scores=other_scores,
-        bank=load_bank(model),
-        voice_windows=voice,
+        bank=load_bank(model, speaker),
+        voice_windows=voices,
+        voice_encoder=speaker.tag if speaker is not None else "model",
     )
     return enrollment, used
