@@ -34,6 +34,9 @@ model:
   # XNNPACK delegate: 3x faster for the shipped kws int8 model here, but slower for the paper model
   # (set false for it); see bench/results/REPORT.md
   xnnpack: true
+  # the speaker encoder owner-only matches voices with (GE2E, docs/ENROLL.md); empty: the keyword
+  # model's own embedding (much weaker at telling voices apart)
+  speaker_path: /opt/handd/share/handd/models/ge2e.tflite
 
 trigger:
   # speech starts this far above the adaptive noise floor, dB (raise it in a loud place)

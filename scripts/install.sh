@@ -238,6 +238,10 @@ install_data() {
         for model in "${models[@]}"; do
             install -m 0644 "$model" "$destdir$share/models/"
             [ -f "${model%.tflite}.json" ] && install -m 0644 "${model%.tflite}.json" "$destdir$share/models/"
+            # the enrollment calibration bank (docs/ENROLL.md), where the model has one
+            if [ -f "${model%.tflite}.bank.npz" ]; then
+                install -m 0644 "${model%.tflite}.bank.npz" "$destdir$share/models/"
+            fi
         done
         say "installed ${#models[@]} model(s) to $share/models"
     else

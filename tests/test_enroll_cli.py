@@ -95,14 +95,15 @@ def test_enroll_names_what_is_wrong(tmp_path: Path) -> None:
 def test_the_daemon_uses_a_good_enrollment_and_runs_without_a_bad_one(
     enrollment: Path, tmp_path: Path
 ) -> None:
-    good = write_config(tmp_path, decision={"enrollment": str(enrollment)})
+    good = write_config(tmp_path, decision={"enrollment": str(enrollment), "owner_only": True})
     result = replay(DATA / "two_felix_3.wav", good)
     assert result.returncode == 0, result.stderr[-2000:]
     recs = records(result.stdout)
     loaded = [r for r in recs if r.get("event") == "enrollment_loaded"]
-    assert loaded and loaded[0]["words"]["two"] == 1
+    assert loaded and loaded[0]["words"]["two"] == 1 and loaded[0]["voice_encoder"].startswith("ge2e:")
     utterances = [r for r in recs if r.get("event") == "utterance"]
     assert utterances and "adapted_label" in utterances[0] and "voice_match" in utterances[0]
+    assert [r["word"] for r in recs if r.get("event") == "command"] == ["two"]  # the wearer's own voice
 
     bad = tmp_path / "bad.json"
     shutil.copy(enrollment, bad)

@@ -103,7 +103,7 @@ def compose_wearer(path: Path) -> None:
     parts += [three * 0.5, gap]  # another word while "two" is asked: asked again
     for gain in (1.0, 0.8, 1.2):
         parts += [two * gain, gap]
-    parts += [other, gap, np.zeros(8 * 16000)]  # free speech, then quiet while the test looks
+    parts += [other, gap, np.zeros(60 * 16000)]  # free speech, then quiet while the test looks
     audio = np.concatenate(parts) + rng.normal(scale=3.0, size=sum(len(p) for p in parts))
     wavfile.write(path, audio)
 

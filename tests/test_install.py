@@ -117,6 +117,9 @@ def test_install_reinstall_and_uninstall_into_destdir(tmp_path: Path) -> None:
         sidecar = model.with_suffix(".json")
         if sidecar.exists():
             assert (venv / "share" / "handd" / "models" / sidecar.name).exists()
+        bank = model.with_suffix(".bank.npz")
+        if bank.exists():
+            assert (venv / "share" / "handd" / "models" / bank.name).read_bytes() == bank.read_bytes()
     if (REPO / "docs" / "INSTALL.md").exists():
         assert (venv / "share" / "doc" / "handd" / "INSTALL.md").exists()
 
