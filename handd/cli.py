@@ -262,6 +262,13 @@ def _enroll(args: argparse.Namespace) -> int:
     try:
         model = Classifier.load(args.model or DEFAULT_MODEL, embedding=True)
         speaker_path = DEFAULT_SPEAKER_MODEL if args.speaker_model is None else args.speaker_model
+        if args.speaker_model is None and not DEFAULT_SPEAKER_MODEL.is_file():
+            print(
+                f"handd enroll: no {DEFAULT_SPEAKER_MODEL.name} here (--speaker-model PATH): the voice "
+                "profile uses the keyword model's own embedding",
+                file=sys.stderr,
+            )
+            speaker_path = Path("")
         speaker = SpeakerEncoder.load(speaker_path) if str(speaker_path) not in ("", ".") else None
         missing = [str(path) for path in args.inputs if not path.exists()]
         if missing:
