@@ -105,6 +105,16 @@ def test_the_daemon_uses_a_good_enrollment_and_runs_without_a_bad_one(
     assert utterances and "adapted_label" in utterances[0] and "voice_match" in utterances[0]
     assert [r["word"] for r in recs if r.get("event") == "command"] == ["two"]  # the wearer's own voice
 
+    other = replay(DATA / "two_sc2gap_1.wav", good)  # "two" in another voice: rejected, and said so
+    assert other.returncode == 0, other.stderr[-2000:]
+    recs = records(other.stdout)
+    assert not [r for r in recs if r.get("event") == "command"]
+    refused = [r for r in recs if r.get("event") == "not_owner"]
+    assert (
+        refused and refused[0]["word"] == "two" and refused[0]["voice_match"] < refused[0]["voice_threshold"]
+    )
+    assert any(r.get("event") == "utterance" and r.get("rejected") == "not_owner" for r in recs)
+
     bad = tmp_path / "bad.json"
     shutil.copy(enrollment, bad)
     bad.write_bytes(bad.read_bytes().replace(b'"two"', b'"tw0"', 1))
