@@ -110,6 +110,16 @@ def _parser() -> argparse.ArgumentParser:
     stream.add_argument("--split", choices=("all", "val", "test"), default="val")
     stream.add_argument("--seed", type=int, default=0)
     stream.add_argument("--out", type=Path, default=Path("runs/stream"))
+    stream.add_argument(
+        "--bed",
+        choices=("pieces", "continuous"),
+        default="pieces",
+        help="background: pieces of recordings with their pauses (default), or continuous (never quiet)",
+    )
+    stream.add_argument(
+        "--vad", choices=("energy", "webrtc", "silero"), default=None, help="override trigger.vad"
+    )
+    stream.add_argument("--model", type=Path, default=None, help="override model.path")
     stream.set_defaults(func=_eval_stream)
 
     enroll_eval = eval_sub.add_parser(
@@ -295,7 +305,17 @@ def _eval_clips(args: argparse.Namespace) -> int:
 def _eval_stream(args: argparse.Namespace) -> int:
     from handd.learn import stream_eval
 
-    return stream_eval.main(args.folder, args.config, args.minutes, args.split, args.seed, args.out)
+    return stream_eval.main(
+        args.folder,
+        args.config,
+        args.minutes,
+        args.split,
+        args.seed,
+        args.out,
+        bed=args.bed,
+        vad=args.vad,
+        model=args.model,
+    )
 
 
 def _eval_enroll(args: argparse.Namespace) -> int:

@@ -155,7 +155,8 @@ class Pipeline:
     async def _listen(
         self, model: Classifier, wearer: Wearer, hand: Hand, actuator: Actuator, stop: asyncio.Event
     ) -> None:
-        trigger = Trigger(self.config.trigger)
+        # The window is as long as the model's feature asks (its sidecar), whatever the model.
+        trigger = Trigger(self.config.trigger, window_samples=model.params.window_samples)
         decider = Decider(self.config.decision)
         async for chunk in self.source.frames():
             self.clock.advance(len(chunk))
@@ -200,6 +201,9 @@ class Pipeline:
             "confidence": round(prediction.confidence, 4),
             "speech_start_t": round(window.speech_start_t, 3),
             "speech_end_t": round(window.speech_end_t, 3),
+            "window_start_t": round(window.start_t, 3),
+            "window_end_t": round(window.end_t, 3),
+            "reason": window.reason,
             "audio_t": round(now, 3),
             "latency_s": round(now - window.speech_end_t + compute_s, 4),
             "compute_ms": round(compute_s * 1000, 2),

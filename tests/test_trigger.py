@@ -346,3 +346,67 @@ def test_noise_that_stays_above_the_floor_after_a_word_does_not_swallow_the_next
     # The same audio with an effectively unbounded tail loses the second word: the bound is what saves it.
     unbounded = Trigger(dataclasses.replace(TriggerSettings(), tail_max_s=5.0))
     assert len(run(unbounded, audio)) == 1
+
+
+# -- the speech detector inside the trigger (trigger.vad) -------------------------------------------------
+
+VADS = ["energy", "webrtc", "silero"]
+
+
+def _words_in_noise(
+    rng: np.random.Generator, snr_db: float = 15.0
+) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """Three real command words (fixtures, 16 kHz) over pink noise, 3 s apart."""
+    bed = pink(12.0, NOISE_RMS, rng)
+    bursts = []
+    for i, name in enumerate(("two_sc2test_0.wav", "off_sc2test_0.wav", "four_sc2gap_1.wav")):
+        word = wavfile.read(DATA / name)
+        frames = word[: word.shape[0] // 160 * 160].reshape(-1, 160)
+        loud = frames[(frames**2).mean(axis=1) > (frames**2).mean(axis=1).max() / 1000].ravel()
+        gain = NOISE_RMS * 10 ** (snr_db / 20) / np.sqrt(np.mean(loud * loud))
+        bursts.append((1.5 + 3.5 * i, word * gain))
+    return mix(bed, bursts)
+
+
+@pytest.mark.parametrize("vad", VADS)
+def test_each_vad_gives_identical_windows_in_any_chunking(vad: str) -> None:
+    pytest.importorskip({"energy": "numpy", "webrtc": "webrtcvad", "silero": "onnxruntime"}[vad])
+    audio, _ = _words_in_noise(np.random.default_rng(5))
+    audio = np.round(audio).astype(np.int16)
+    settings = TriggerSettings(vad=vad)  # type: ignore[arg-type]
+    by_chunk = {
+        n: [_fields(w) for w in run(Trigger(settings), audio, chunk=n)] for n in (160, 333, 512, 7919)
+    }
+    reference = by_chunk[160]
+    assert reference, f"{vad}: no window at all"
+    for n, windows in by_chunk.items():
+        assert windows == reference, f"{vad}: chunks of {n} samples"
+
+
+@pytest.mark.parametrize("vad", VADS)
+def test_each_vad_finds_real_words_and_holds_them(vad: str) -> None:
+    pytest.importorskip({"energy": "numpy", "webrtc": "webrtcvad", "silero": "onnxruntime"}[vad])
+    audio, spans = _words_in_noise(np.random.default_rng(6))
+    windows = run(Trigger(TriggerSettings(vad=vad)), audio)  # type: ignore[arg-type]
+    for start, end in spans:
+        centre = (start + end) / 2 / SR
+        hits = [w for w in windows if w.start_t <= centre <= w.end_t]
+        assert hits, f"{vad}: no window holds the word at {start / SR:.2f}-{end / SR:.2f} s"
+
+
+def test_vad_settings_are_checked() -> None:
+    with pytest.raises(ConfigError, match=r"trigger\.vad"):
+        build(TriggerSettings, {"vad": "loudness"}, "trigger")
+    with pytest.raises(ConfigError, match=r"trigger\.frame_ms"):
+        build(TriggerSettings, {"vad": "webrtc", "frame_ms": 12.5}, "trigger")
+
+
+def test_the_window_is_as_long_as_the_model_asks() -> None:
+    rng = np.random.default_rng(2)
+    audio, spans = mix(_quiet_stream(6.0, rng), [(2.0, 8000 * voiced_burst(0.4, rng))])
+    for samples in (16000, 24000):
+        windows = run(Trigger(window_samples=samples), audio)
+        assert len(windows) == 1 and windows[0].samples.shape == (samples,)
+        w = windows[0]
+        assert w.end_t - w.start_t == pytest.approx(samples / SR)
+        assert w.start_t * SR <= spans[0][0] and w.end_t * SR >= spans[0][1]

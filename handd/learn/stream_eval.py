@@ -1,8 +1,19 @@
 """`handd eval stream`: the whole pipeline scored on a labelled stream built from real clips.
 
-The stream: a background-noise bed (the folder's ``_background_noise_`` recordings, looped and cross-faded),
-utterances every few seconds, each scaled to a random SNR over the bed; about a third are other words
-(`unknown`). It is replayed through the daemon's own `Pipeline` (audio time, simulated hand) and scored:
+The stream: a background-noise bed built from the folder's ``_background_noise_`` recordings, utterances
+every few seconds, each scaled to a random SNR over the bed; about a third are other words (`unknown`).
+Two beds (``--bed``):
+
+- ``pieces`` (the default, as before): pieces of 5-20 s of one recording after another, each scaled to the
+  bed level and butted together; a recording's own quiet stretches (digital silence in some of the Precise
+  ones) stay in, so the bed has pauses and abrupt changes. The SNR is against the bed's overall level.
+- ``continuous``: the bed is never quiet. Two layers (say a fan and a tap at once), each a sequence of
+  5-20 s pieces of the recordings with their near-silent frames (below -70 dBFS) cut out and 0.5 s
+  cross-fades between pieces, the second layer 0-10 dB under the first; the sum drifts slowly in level
+  (+-4 dB over tens of seconds), as a room's noise does. Each utterance's SNR is against the bed around it
+  (1 s either side), so it is what a listener hears at that moment.
+
+It is replayed through the daemon's own `Pipeline` (audio time, simulated hand) and scored:
 
 - recall per command word: a `command` record with the right word between the utterance's start and 1.5 s
   after its end;
@@ -13,6 +24,12 @@ utterances every few seconds, each scaled to a random SNR over the bed; about a 
   unknowns and triggers in noise that moved a finger), per hour of stream;
 - latency from speech end (true end, from the clip's energy envelope) to the `command` record, plus compute;
 - replay speed: stream seconds per wall second;
+- window placement (from the daemon's ``utterance`` records: every classified window): per command or
+  other-word utterance the first window that overlaps its speech, the distance of its centre from the
+  speech centre (median, p90), the share of utterances whose window holds the whole speech, those that got
+  no window, and how many windows ended at ``trigger.max_speech_s`` (``reason`` ``max_speech``) in all and
+  on an utterance;
+- partial-word firings: accepted commands whose window held less than half of the word's speech;
 - 95 % intervals for the recall (Wilson) and the false movements per hour (exact Poisson): a 10-minute
   stream holds about 120 commands, and none of its false movements still allows 22 per hour.
 
@@ -31,7 +48,7 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -47,6 +64,15 @@ if TYPE_CHECKING:
 
 COMMANDS = tuple(label for label in LABELS if label != "unknown")
 MATCH_AFTER_END_S = 1.5
+Bed = Literal["pieces", "continuous"]
+BEDS: tuple[Bed, ...] = ("pieces", "continuous")
+CROSSFADE_S = 0.5
+QUIET_DBFS = -70.0
+"""Continuous bed: 10 ms frames of a recording quieter than this are cut out (digital silence, pauses)."""
+DRIFT_DB = 4.0
+DRIFT_KNOT_S = 10.0
+SECOND_LAYER_DB = (0.0, 10.0)
+LOCAL_SNR_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -72,6 +98,8 @@ class StreamSpec:
     other_fraction: float = 1 / 3
     bed_dbfs: float = -45.0
     seed: int = 0
+    bed: Bed = "pieces"
+    """``pieces`` or ``continuous`` (the module docstring)."""
 
 
 def speech_bounds(samples: npt.NDArray[np.float64], rate: int = SAMPLE_RATE) -> tuple[int, int]:
@@ -112,7 +140,7 @@ def build_stream(
         clip = group[int(rng.integers(len(group)))]
         chosen.append((clip, float(rng.uniform(*spec.snr_db))))
         budget -= len(_trimmed(str(clip.path))) + float(np.mean(spec.gap_s)) * SAMPLE_RATE
-    return compose(chosen, noise, spec.gap_s, spec.bed_dbfs, rng)
+    return compose(chosen, noise, spec.gap_s, spec.bed_dbfs, rng, spec.bed)
 
 
 @functools.lru_cache(maxsize=4096)
@@ -129,8 +157,12 @@ def compose(
     gap_s: tuple[float, float],
     bed_dbfs: float,
     rng: np.random.Generator,
+    bed_kind: Bed = "pieces",
 ) -> tuple[npt.NDArray[np.float64], list[Utterance]]:
-    """The clips in order, each at its SNR over a noise bed, with random gaps; samples and truth."""
+    """The clips in order, each at its SNR over a noise bed, with random gaps; samples and truth.
+
+    The clips and gaps are drawn before the bed, so one seed gives the same utterances at the same times
+    over either bed."""
     pieces = []
     t = int(rng.uniform(*gap_s) * SAMPLE_RATE)
     for clip, snr in chosen:
@@ -138,13 +170,17 @@ def compose(
         pieces.append((t, samples, clip, snr, speech_bounds(samples)))
         t += len(samples) + int(rng.uniform(*gap_s) * SAMPLE_RATE)
     total = t
-    bed = _noise_bed(noise, total, rng)
+    bed = _noise_bed(noise, total, rng) if bed_kind == "pieces" else continuous_bed(noise, total, rng)
     bed_rms = 32768.0 * 10 ** (bed_dbfs / 20)
     bed *= bed_rms / _rms(bed)
     stream = bed.copy()
     utterances = []
+    around = int(LOCAL_SNR_S * SAMPLE_RATE)
     for offset, samples, clip, snr, (start, end) in pieces:
-        gain = bed_rms * 10 ** (snr / 20) / _rms(samples[start:end])
+        level = bed_rms
+        if bed_kind == "continuous":
+            level = _rms(bed[max(0, offset - around) : offset + len(samples) + around])
+        gain = level * 10 ** (snr / 20) / _rms(samples[start:end])
         stream[offset : offset + len(samples)] += samples * gain
         utterances.append(
             Utterance(
@@ -173,6 +209,53 @@ def _noise_bed(noise: Sequence[Path], total: int, rng: np.random.Generator) -> n
         bed[t : t + length] = piece
         t += length
     return bed
+
+
+def continuous_bed(noise: Sequence[Path], total: int, rng: np.random.Generator) -> npt.NDArray[np.float64]:
+    """A bed that is never quiet (module docstring): two cross-faded layers of the recordings without their
+    quiet frames, the second 0-10 dB under the first, drifting +-4 dB in level. Any scale: it is normalised
+    by the caller."""
+    recordings = [_audible(wavfile.read(path)) for path in noise]
+    recordings = [r for r in recordings if r.size >= SAMPLE_RATE // 10]
+    if not recordings:
+        return rng.normal(0.0, 1.0, total)
+    first = _layer(recordings, total, rng)
+    second = _layer(recordings, total, rng) * 10 ** (-rng.uniform(*SECOND_LAYER_DB) / 20)
+    knots = np.arange(0.0, total / SAMPLE_RATE + 2 * DRIFT_KNOT_S, DRIFT_KNOT_S)
+    drift_db = np.interp(np.arange(total) / SAMPLE_RATE, knots, rng.uniform(-DRIFT_DB, DRIFT_DB, len(knots)))
+    return (first + second) * 10 ** (drift_db / 20)
+
+
+def _audible(samples: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """The recording without its 10 ms frames quieter than `QUIET_DBFS`."""
+    hop = SAMPLE_RATE // 100
+    frames = samples[: len(samples) // hop * hop].reshape(-1, hop)
+    level = 10 * np.log10(np.mean(frames * frames, axis=1) / 32768.0**2 + 1e-12)
+    kept: npt.NDArray[np.float64] = frames[level > QUIET_DBFS].ravel()
+    return kept
+
+
+def _layer(
+    recordings: Sequence[npt.NDArray[np.float64]], total: int, rng: np.random.Generator
+) -> npt.NDArray[np.float64]:
+    """5-20 s pieces of random recordings, each at unit RMS, overlapping by an equal-power cross-fade."""
+    out = np.zeros(total)
+    t, first = 0, True
+    while t < total:
+        source = recordings[int(rng.integers(len(recordings)))]
+        length = min(int(rng.uniform(5, 20) * SAMPLE_RATE), len(source))
+        begin = int(rng.integers(0, len(source) - length + 1))
+        piece = source[begin : begin + length] / _rms(source[begin : begin + length])
+        fade = min(int(CROSSFADE_S * SAMPLE_RATE), length // 3)
+        ramp = np.sin(0.5 * np.pi * (np.arange(fade) + 0.5) / fade) if fade else np.zeros(0)
+        if not first:
+            piece[:fade] *= ramp
+        piece[length - fade :] *= ramp[::-1]
+        end = min(total, t + length)
+        out[t:end] += piece[: end - t]
+        t += max(1, length - fade)
+        first = False
+    return out
 
 
 def score(utterances: Sequence[Utterance], records: Sequence[Record], duration_s: float) -> dict[str, Any]:
@@ -212,6 +295,7 @@ def score(utterances: Sequence[Utterance], records: Sequence[Record], duration_s
             false_moves += 1
     said_commands = sum(said[w] for w in COMMANDS)
     hours = duration_s / 3600
+    placement = _placement(utterances, records, commands)
     return {
         "duration_s": round(duration_s, 1),
         "utterances": len(utterances),
@@ -231,6 +315,50 @@ def score(utterances: Sequence[Utterance], records: Sequence[Record], duration_s
         ),
         "latency_p50_ms": round(float(np.percentile(latencies, 50)) * 1000, 1) if latencies else None,
         "latency_p95_ms": round(float(np.percentile(latencies, 95)) * 1000, 1) if latencies else None,
+        **placement,
+    }
+
+
+def _placement(
+    utterances: Sequence[Utterance], records: Sequence[Record], commands: Sequence[Record]
+) -> dict[str, Any]:
+    """Where the trigger put its windows (the module docstring's placement figures)."""
+    windows = [r for r in records if r.get("event") == "utterance" and "window_start_t" in r]
+    if not windows:
+        return {}
+    spans = np.array([[float(w["window_start_t"]), float(w["window_end_t"])] for w in windows])
+    offsets, whole, missed, overlong_on_speech = [], 0, 0, 0
+    for u in utterances:
+        overlapping = np.flatnonzero((spans[:, 0] < u.speech_end_t) & (spans[:, 1] > u.speech_start_t))
+        if not overlapping.size:
+            missed += 1
+            continue
+        first = int(overlapping[0])
+        start, end = spans[first]
+        offsets.append(abs(0.5 * (start + end) - 0.5 * (u.speech_start_t + u.speech_end_t)))
+        whole += int(start <= u.speech_start_t + 1e-3 and end >= u.speech_end_t - 1e-3)
+        overlong_on_speech += int(windows[first].get("reason") == "max_speech")
+    window_at = {round(float(w["audio_t"]), 3): spans[i] for i, w in enumerate(windows)}
+    partial = 0
+    for record in commands:
+        span = window_at.get(round(float(record["audio_t"]), 3))
+        if span is None:
+            continue
+        for u in utterances:
+            held = min(span[1], u.speech_end_t) - max(span[0], u.speech_start_t)
+            if held > 0:
+                partial += int(held < 0.5 * (u.speech_end_t - u.speech_start_t))
+                break
+    offset_ms = np.array(offsets) * 1000
+    return {
+        "windows": len(windows),
+        "utterances_without_window": missed,
+        "windows_max_speech": sum(int(w.get("reason") == "max_speech") for w in windows),
+        "utterances_max_speech": overlong_on_speech,
+        "window_holds_whole_speech": round(whole / len(offsets), 4) if offsets else None,
+        "window_offset_p50_ms": round(float(np.percentile(offset_ms, 50)), 1) if offsets else None,
+        "window_offset_p90_ms": round(float(np.percentile(offset_ms, 90)), 1) if offsets else None,
+        "partial_word_firings": partial,
     }
 
 
@@ -291,6 +419,8 @@ def evaluate(config: Config, clips: Sequence[data.Clip], noise: Sequence[Path], 
     metrics["snr_db"] = list(spec.snr_db)
     metrics["speakers"] = len({u.speaker for u in utterances})
     metrics["model"] = config.model.path
+    metrics["bed"] = spec.bed
+    metrics["vad"] = config.trigger.vad
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     with (out / "records.jsonl").open("w") as handle:
         for record in records:
@@ -314,6 +444,18 @@ def markdown(metrics: dict[str, Any]) -> str:
          f"{metrics['latency_p50_ms']} / {metrics['latency_p95_ms']} ms"),
         ("replay speed", f"{metrics['replay_speed_x']}x real time"),
     ]  # fmt: skip
+    if "windows" in metrics:
+        rows += [
+            ("bed", str(metrics.get("bed", "pieces"))),
+            ("utterances whose window ran to max_speech_s",
+             f"{metrics['utterances_max_speech']} of {metrics['utterances']} "
+             f"({metrics['windows_max_speech']} such windows in all)"),
+            ("utterances without a window", str(metrics["utterances_without_window"])),
+            ("window holds the whole speech", _pct(metrics["window_holds_whole_speech"])),
+            ("window centre to speech centre p50 / p90",
+             f"{metrics['window_offset_p50_ms']} / {metrics['window_offset_p90_ms']} ms"),
+            ("commands fired on less than half a word", str(metrics["partial_word_firings"])),
+        ]  # fmt: skip
     lines = ["| metric | value |", "|---|---|", *(f"| {k} | {v} |" for k, v in rows)]
     per_word = " ".join(f"{w} {_pct(r)}" for w, r in metrics["recall_per_word"].items())
     return "\n".join([*lines, "", f"recall per word: {per_word}"])
@@ -327,16 +469,42 @@ def _pct(value: float | None) -> str:
     return "n/a" if value is None else f"{100 * value:.1f} %"
 
 
-def main(folder: Path, config_path: Path | None, minutes: float, split: str, seed: int, out: Path) -> int:
+def main(
+    folder: Path,
+    config_path: Path | None,
+    minutes: float,
+    split: str,
+    seed: int,
+    out: Path,
+    bed: Bed = "pieces",
+    vad: str | None = None,
+    model: Path | None = None,
+) -> int:
+    """``handd eval stream``; ``vad`` and ``model`` override ``trigger.vad`` and ``model.path``."""
     from handd.config import load_config
+    from handd.errors import ConfigError
+    from handd.settings import build
 
     config = load_config(config_path)
+    if vad is not None:
+        try:
+            trigger = build(
+                type(config.trigger), {**dataclasses.asdict(config.trigger), "vad": vad}, "trigger"
+            )
+        except ConfigError as error:
+            print(f"handd eval stream: {error}")
+            return 2
+        config = dataclasses.replace(config, trigger=trigger)
+    if model is not None:
+        config = dataclasses.replace(
+            config, model=dataclasses.replace(config.model, path=str(model.resolve()))
+        )
     dataset = data.load_folder(folder)
     clips = dataset.select(split)  # type: ignore[arg-type]
     if not clips:
         print(f"handd eval stream: {folder} has no clips in split {split!r}")
         return 2
-    metrics = evaluate(config, clips, dataset.noise, StreamSpec(minutes=minutes, seed=seed), out)
+    metrics = evaluate(config, clips, dataset.noise, StreamSpec(minutes=minutes, seed=seed, bed=bed), out)
     print(markdown(metrics))
     print(f"\n(records, stream and truth in {out})")
     return 0

@@ -1,7 +1,8 @@
-"""Trigger: a voice-activity detector that picks the 1 s window around each utterance for the classifier.
+"""Trigger: a voice-activity detector that picks the window around each utterance for the classifier.
 
 Pure and on audio time: `Trigger.process(chunk)` takes int16-unit samples in any chunking and returns the
-windows completed by them. Internally the stream is cut into fixed frames of ``frame_ms`` (leftovers kept),
+windows completed by them. A window is as long as the model asks (``window_samples``, from its sidecar's
+feature: 1 s for the DS-CNN). Internally the stream is cut into fixed frames of ``frame_ms`` (leftovers kept),
 and every decision is made per frame, so the same audio in any chunking gives the same windows.
 
 Per frame:
@@ -14,6 +15,9 @@ Per frame:
 3. Speech starts after ``onset_frames`` consecutive frames above floor + ``margin_db`` (and above
    ``min_level_dbfs``); it continues while frames stay above floor + ``release_margin_db`` and ends after
    ``hangover_frames`` frames below that. Segments shorter than ``min_speech_s`` are clicks, not words.
+   With ``vad`` ``webrtc`` or ``silero`` (`handd.listen.vad`) that detector's per-frame decision replaces
+   both level tests (a frame is still never speech below ``min_level_dbfs``); the floor is still kept,
+   for the window's placement and the utterance's peak.
 4. The window is emitted as soon as the utterance ends (hangover elapsed) or reaches ``max_speech_s``
    (then the rest of that sound is ignored until it ends). It is placed on the utterance: ``centre``
    centres it on the energy centroid but keeps ``pre_roll_s`` before the onset and the speech end inside
@@ -41,6 +45,7 @@ import numpy as np
 import numpy.typing as npt
 
 from handd.errors import ConfigError
+from handd.listen import vad as vads
 from handd.listen.features import SAMPLE_RATE, WINDOW_SAMPLES
 from handd.listen.ring_buffer import RingBuffer
 from handd.settings import setting
@@ -58,6 +63,17 @@ class TriggerSettings:
     """How speech is found in the stream and which second of it is classified."""
 
     frame_ms: float = setting(10.0, "VAD frame length, ms (whole samples at 16 kHz)", min=5.0, max=50.0)
+    vad: Literal["energy", "webrtc", "silero"] = setting(
+        "energy",
+        "the speech test per frame: energy (level over the noise floor), webrtc (WebRTC VAD), "
+        "silero (Silero VAD, ONNX); webrtc and silero need the vad extra",
+    )
+    webrtc_mode: int = setting(
+        3, "WebRTC VAD aggressiveness, 0-3 (3 rejects the most non-speech)", min=0, max=3
+    )
+    silero_threshold: float = setting(
+        0.5, "Silero speech probability that starts speech (it ends 0.15 lower)", min=0.05, max=0.95
+    )
     band_low_hz: float = setting(200.0, "lower edge of the band whose level is measured, Hz", min=20.0)
     band_high_hz: float = setting(4000.0, "upper edge of that band, Hz", max=7900.0)
     margin_db: float = setting(9.0, "speech starts this far above the noise floor, dB", min=1.0, max=60.0)
@@ -91,7 +107,7 @@ class TriggerSettings:
     max_speech_s: float = setting(
         1.5, "a sound this long gets its window at once; the rest of it is ignored, s", min=0.2, max=10.0
     )
-    placement: Literal["centre", "onset"] = setting("centre", "where the 1 s window sits on the utterance")
+    placement: Literal["centre", "onset"] = setting("centre", "where the window sits on the utterance")
     pre_roll_s: float = setting(0.1, "audio kept before the speech onset, s", min=0.0, max=0.9)
     tail_max_s: float = setting(
         0.3,
@@ -117,6 +133,8 @@ class TriggerSettings:
                 f"{prefix}release_margin_db",
                 f"{self.release_margin_db} is above margin_db {self.margin_db} (speech would end at once)",
             )
+        if self.vad == "webrtc" and self.frame_ms not in (10.0, 20.0, 30.0):
+            raise ConfigError(f"{prefix}frame_ms", f"{self.frame_ms:g}: the webrtc VAD takes 10, 20 or 30")
         if self.min_speech_s >= self.max_speech_s:
             raise ConfigError(
                 f"{prefix}min_speech_s", f"{self.min_speech_s} must be below max_speech_s {self.max_speech_s}"
@@ -129,10 +147,10 @@ class TriggerSettings:
 
 @dataclass(frozen=True, eq=False)  # holds an array: compare fields, not windows
 class Window:
-    """One second of audio to classify and where it sits in the stream (audio time, seconds)."""
+    """The audio to classify and where it sits in the stream (audio time, seconds)."""
 
     samples: Float64Array
-    """(16000,) float64 in int16 units, like `handd.listen.wavfile.read`."""
+    """(window_samples,) float64 in int16 units, like `handd.listen.wavfile.read`."""
     start_t: float
     end_t: float
     speech_start_t: float
@@ -157,12 +175,22 @@ class Trigger:
 
     _IDLE, _SPEECH, _OVERLONG, _TAIL = 0, 1, 2, 3
 
-    def __init__(self, settings: TriggerSettings | None = None, emit: Emit | None = None) -> None:
+    def __init__(
+        self,
+        settings: TriggerSettings | None = None,
+        emit: Emit | None = None,
+        window_samples: int = WINDOW_SAMPLES,
+    ) -> None:
         from scipy.signal import butter, sosfilt
 
         self.settings = s = settings or TriggerSettings()
         self.emit = emit
+        if window_samples < 1:
+            raise ValueError(f"window_samples must be positive, got {window_samples}")
+        self.window_samples = window_samples
+        self._window_s = window_samples / SAMPLE_RATE
         self._frame = s.frame_samples
+        self.vad = vads.make(s.vad, self._frame, s.webrtc_mode, s.silero_threshold)
         self._frame_s = self._frame / SAMPLE_RATE
         self._sosfilt = sosfilt
         self._sos = butter(2, [s.band_low_hz, s.band_high_hz], btype="bandpass", fs=SAMPLE_RATE, output="sos")
@@ -173,12 +201,12 @@ class Trigger:
             s.max_speech_s
             + s.pre_roll_s
             + s.max_wait_s
-            + 1.0
+            + self._window_s
             + (s.hangover_frames + s.onset_frames + 2) * self._frame_s
         )
         self._max_wait_samples = round(s.max_wait_s * SAMPLE_RATE)
         self._waiting: list[tuple[int, _Utterance]] = []  # (window start sample, utterance), due in order
-        self._ring = RingBuffer(math.ceil(history_s * SAMPLE_RATE) + WINDOW_SAMPLES, np.float64)
+        self._ring = RingBuffer(math.ceil(history_s * SAMPLE_RATE) + window_samples, np.float64)
         self._frames_seen = 0
         self._warmup_frames = max(1, math.ceil(s.warmup_s / self._frame_s))
         self._rise_per_frame = s.floor_rise_db_per_s * self._frame_s
@@ -239,6 +267,8 @@ class Trigger:
 
         audible = level > s.min_level_dbfs
         informative = level > _SILENCE_DBFS
+        # The detector sees every frame, warm-up included, so its state follows the whole stream.
+        detected = self.vad.is_speech(frame) if self.vad is not None else None
         if self.floor_db is None:
             if informative:
                 # Learn the floor from a low percentile: robust to a click or a word during the warm-up.
@@ -250,13 +280,17 @@ class Trigger:
         if informative:
             self._update_floor(level, floor)
         above = level - floor
-        loud = audible and above > s.margin_db
-        # Speech goes on while it stays above the floor and within release_below_peak_db of the utterance's
-        # loudest frame: a word's end is found even when the noise after it fluctuates above the floor.
-        sounding = audible and above > s.release_margin_db
-        on = sounding
-        if self._state == self._SPEECH:
-            on = sounding and above > self._peak_db - s.release_below_peak_db
+        if detected is not None:
+            loud = sounding = on = audible and detected
+        else:
+            loud = audible and above > s.margin_db
+            # Speech goes on while it stays above the floor and within release_below_peak_db of the
+            # utterance's loudest frame: a word's end is found even when the noise after it fluctuates
+            # above the floor.
+            sounding = audible and above > s.release_margin_db
+            on = sounding
+            if self._state == self._SPEECH:
+                on = sounding and above > self._peak_db - s.release_below_peak_db
         weight = 10.0 ** (level / 10.0) - 10.0 ** (floor / 10.0)
 
         if self._state == self._IDLE:
@@ -344,13 +378,13 @@ class Trigger:
 
     def _release_waiting(self, windows: list[Window]) -> None:
         """Emit the placed windows whose last sample has now been seen."""
-        while self._waiting and self._waiting[0][0] + WINDOW_SAMPLES <= self.samples_seen:
+        while self._waiting and self._waiting[0][0] + self.window_samples <= self.samples_seen:
             start_sample, u = self._waiting.pop(0)
             windows.append(
                 Window(
                     samples=self._read_window(start_sample),
                     start_t=start_sample / SAMPLE_RATE,
-                    end_t=(start_sample + WINDOW_SAMPLES) / SAMPLE_RATE,
+                    end_t=(start_sample + self.window_samples) / SAMPLE_RATE,
                     speech_start_t=u.speech_start_t,
                     speech_end_t=u.speech_end_t,
                     decided_t=self.samples_seen / SAMPLE_RATE,
@@ -363,7 +397,7 @@ class Trigger:
         """First sample of the window for the utterance just declared over (at `samples_seen`)."""
         s = self.settings
         onset_bound = self._speech_start - s.pre_roll_s  # latest start that keeps the pre-roll
-        end_bound = self._speech_end - 1.0  # earliest start that keeps the speech end
+        end_bound = self._speech_end - self._window_s  # earliest start that keeps the speech end
         if s.placement == "onset":
             start = onset_bound
         else:
@@ -371,18 +405,18 @@ class Trigger:
                 centre = self._weighted_t / self._weight_sum
             else:
                 centre = 0.5 * (self._speech_start + self._speech_end)
-            start = centre - 0.5
+            start = centre - 0.5 * self._window_s
             if end_bound <= onset_bound:  # the utterance fits: keep both ends in
                 start = min(max(start, end_bound), onset_bound)
             else:  # longer than the window: stay within the utterance
                 start = min(max(start, onset_bound), end_bound)
         start_sample = round(start * SAMPLE_RATE)
-        latest = self.samples_seen + self._max_wait_samples - WINDOW_SAMPLES
+        latest = self.samples_seen + self._max_wait_samples - self.window_samples
         return min(start_sample, latest)
 
     def _read_window(self, start_sample: int) -> Float64Array:
-        end_sample = start_sample + WINDOW_SAMPLES
+        end_sample = start_sample + self.window_samples
         held_from = max(start_sample, self._ring.oldest_index, 0)
-        samples = np.zeros(WINDOW_SAMPLES)
+        samples = np.zeros(self.window_samples)
         samples[held_from - start_sample :] = self._ring.read_range(held_from, end_sample)
         return samples
