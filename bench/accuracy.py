@@ -138,7 +138,7 @@ def markdown(result: dict[str, Any]) -> str:
                 "unknown accepted, speaker-balanced",
                 "clip-counted bal acc",
                 "clip-counted unknown accepted",
-                *(f"recall {k}" for k in labels),
+                *(f"recall {k} (clips)" for k in labels),
             ],
             table,
         )

@@ -192,11 +192,18 @@ def balanced_value(accuracy: dict[str, Any], key: str = "balanced_accuracy") -> 
     return float(people["overall"][key] if people else accuracy[key])
 
 
+def balanced_label(accuracy: dict[str, Any]) -> str:
+    """What `balanced_cell` shows: ``speaker-balanced accuracy`` or, for an older result, ``balanced
+    accuracy``."""
+    return "speaker-balanced accuracy" if accuracy.get("speaker_balanced") else "balanced accuracy"
+
+
 def balanced_cell(accuracy: dict[str, Any], key: str = "balanced_accuracy") -> str:
-    """The speaker-balanced figure with its interval where `score` has it, else the clip-counted one."""
+    """The speaker-balanced figure with its interval where `score` has it, else the clip-counted one,
+    marked so (a result file from before speakers were recorded)."""
     people = accuracy.get("speaker_balanced")
     if not people:
-        return pct(accuracy[key])
+        return f"{pct(accuracy[key])} (clip-counted: an older result)"
     overall = people["overall"]
     if key == "unknown_accepted" and "unknown" not in overall["per_class_recall"]:
         return "-"

@@ -194,7 +194,7 @@ def headline(results: dict[str, dict[str, Any]]) -> list[str]:
             ours = next(r for r in p["systems"] if r["name"] == name)
             a, c, m = ours["accuracy"], ours["cpu_per_clip"], ours["memory"]
             lines.append(
-                f"- **{ours['name']}**: speaker-balanced accuracy {common.balanced_cell(a)}, unknown "
+                f"- **{ours['name']}**: {common.balanced_label(a)} {common.balanced_cell(a)}, unknown "
                 f"accepted {common.balanced_cell(a, 'unknown_accepted')}, "
                 f"{c['mean_ms']:.2f} ms CPU per clip, "
                 f"{m['model_rss_mb']:.0f} MB RSS added by loading it, peak RSS {m['peak_rss_mb']:.0f} MB."
@@ -204,7 +204,7 @@ def headline(results: dict[str, dict[str, Any]]) -> list[str]:
             peer = next(s for s in p["systems"] if s["name"] == r["peer"])
             pa, pc, pm = peer["accuracy"], peer["cpu_per_clip"], peer["memory"]
             lines.append(
-                f"- **{peer['name']}**: {common.balanced_cell(pa)} speaker-balanced accuracy "
+                f"- **{peer['name']}**: {common.balanced_label(pa)} {common.balanced_cell(pa)} "
                 f"({100 * r['balanced_accuracy_handd_minus_peer']:+.1f} points for {ours_name}), "
                 f"unknown accepted {common.balanced_cell(pa, 'unknown_accepted')}, "
                 f"{pc['mean_ms']:.1f} ms CPU per clip "

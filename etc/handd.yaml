@@ -39,7 +39,15 @@ model:
   speaker_path: /opt/handd/share/handd/models/ge2e.tflite
 
 trigger:
-  # speech starts this far above the adaptive noise floor, dB (raise it in a loud place)
+  # the speech test per 10 ms frame: energy (level over the adaptive noise floor), webrtc (WebRTC VAD) or
+  # silero (Silero VAD, ONNX); webrtc and silero need the vad extra (pip install 'handd[vad]').
+  # Measured on the same streams: docs/MODEL.md, "The trigger in continuous noise"
+  vad: energy
+  # webrtc only: aggressiveness 0-3 (3 rejects the most non-speech)
+  webrtc_mode: 3
+  # silero only: speech probability that starts speech (it ends 0.15 lower)
+  silero_threshold: 0.5
+  # speech starts this far above the adaptive noise floor, dB (raise it in a loud place; energy only)
   margin_db: 9.0
   # frames quieter than this are never speech, dBFS
   min_level_dbfs: -60.0
