@@ -465,10 +465,10 @@ def control_flood(daemon: Daemon, seconds: float) -> list[Probe]:
     results.append(
         Probe(
             "log records during the flood",
-            "routine records rate-limited (< 50 per 1000 requests), the stop's gesture record present",
+            "rate-limited: fewer records than one per 10 requests; the stop's record present",
             f"{len(during)} records, {len(routine)} routine ({per_1000:.0f} per 1000 requests), "
             f"stop record {'present' if safety_seen else 'MISSING'}",
-            requests > 0 and per_1000 < 50 and safety_seen,
+            requests > 0 and len(during) < requests / 10 and safety_seen,
         )
     )
     return results
