@@ -14,6 +14,7 @@ from importlib.machinery import ModuleSpec
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 import pytest
 
 from handd.errors import ModelError
@@ -25,19 +26,35 @@ MODELS = sorted((REPO / "models").glob("*.tflite"))
 # The labelled fixture clips (five_felix_3.wav ...), not the broken files kept for the error tests.
 CLIPS = sorted(p for p in (REPO / "tests" / "data").glob("*.wav") if p.stem.split("_")[0] in LABELS)
 
-# What runs in a separate interpreter: every shipped model loaded and run on every labelled fixture clip.
+# What runs in a separate interpreter: every shipped model loaded and invoked. A keyword model (sidecar
+# handd-model/1) goes through Classifier on every labelled fixture clip; any other model (the speaker
+# encoder) through the bare interpreter on a fixed pseudo-random input of its own shape and type.
 CLASSIFY_ALL = """
 import json, sys
 import importlib.metadata
+from pathlib import Path
+import numpy as np
 from handd.listen import runtime, wavfile
-from handd.listen.classifier import Classifier
+from handd.listen.classifier import SIDECAR_FORMAT, Classifier, make_interpreter
 print(json.dumps({"runtime": importlib.metadata.version("ai-edge-litert"),
                   "module": runtime.interpreter_module().__file__}))
 for model_path in sys.argv[2].split(","):
-    model = Classifier.load(model_path)
-    for clip in sys.argv[1].split(","):
-        p = model.classify(wavfile.one_second(wavfile.read(clip)))
-        print(json.dumps({"model": model_path, "clip": clip, "label": p.label, "scores": p.scores}))
+    if json.loads(Path(model_path).with_suffix(".json").read_text()).get("format") == SIDECAR_FORMAT:
+        model = Classifier.load(model_path)
+        for clip in sys.argv[1].split(","):
+            p = model.classify(wavfile.one_second(wavfile.read(clip)))
+            print(json.dumps({"model": model_path, "clip": clip, "label": p.label, "scores": p.scores}))
+        continue
+    interpreter = make_interpreter(Path(model_path))
+    rng = np.random.default_rng(0)
+    for detail in interpreter.get_input_details():
+        shape, dtype = [int(d) for d in detail["shape"]], np.dtype(detail["dtype"])
+        values = rng.random(shape) if dtype.kind == "f" else rng.integers(-100, 100, shape)
+        interpreter.set_tensor(detail["index"], values.astype(dtype))
+    interpreter.invoke()
+    outputs = [interpreter.get_tensor(d["index"]).astype(float).ravel().tolist()
+               for d in interpreter.get_output_details()]
+    print(json.dumps({"model": model_path, "clip": None, "label": None, "outputs": outputs}))
 """
 
 
@@ -120,16 +137,22 @@ def _classify_all(extra_path: Path | None) -> list[dict[str, object]]:
 def test_every_shipped_model_loads_on_the_oldest_runtime() -> None:
     """Every model in models/ (a new one too) loads on OLDEST_LITERT and gives the newest runtime's answers.
 
-    The outputs are int8: one quantization step (1/256) is the most two runtimes' kernels may differ by.
+    A keyword model's outputs are int8: one quantization step (1/256) is the most two runtimes' kernels may
+    differ by; a float model's agree to rounding.
     """
     oldest = _classify_all(_oldest_runtime_dir())
     newest = _classify_all(None)
     assert oldest[0]["runtime"] == runtime.OLDEST_LITERT, oldest[0]
     assert newest[0]["runtime"] != runtime.OLDEST_LITERT, "the test venv should have a newer runtime"
-    assert len(oldest) == len(newest) == 1 + len(MODELS) * len(CLIPS)
+    assert {r["model"] for r in oldest[1:]} == {str(m) for m in MODELS}
+    assert len(oldest) == len(newest)
     for old, new in zip(oldest[1:], newest[1:], strict=True):
         assert (old["model"], old["clip"], old["label"]) == (new["model"], new["clip"], new["label"])
-        old_scores, new_scores = old["scores"], new["scores"]
-        assert isinstance(old_scores, dict) and isinstance(new_scores, dict)
-        worst = max(abs(old_scores[k] - new_scores[k]) for k in new_scores)
-        assert worst <= 1 / 256 + 1e-4, (old, new)
+        if "scores" in new:
+            old_scores, new_scores = old["scores"], new["scores"]
+            assert isinstance(old_scores, dict) and isinstance(new_scores, dict)
+            worst = max(abs(old_scores[k] - new_scores[k]) for k in new_scores)
+            assert worst <= 1 / 256 + 1e-4, (old, new)
+        else:  # a float model: the two runtimes' kernels agree to float rounding
+            for a, b in zip(old["outputs"], new["outputs"], strict=True):  # type: ignore[call-overload]
+                assert np.allclose(a, b, rtol=1e-3, atol=1e-5), old["model"]
