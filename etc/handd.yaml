@@ -129,6 +129,10 @@ controller:
 hardware:
   # ltc2605: the DAC board through smbus2 on /dev/i2c-<actuator.i2c_bus>; simulated: the in-package fake
   driver: ltc2605
+  # One daemon per DAC board: an exclusive lock on <lock_dir>/i2c-<bus>-0x<address>.lock is taken before
+  # the first DAC write (a second daemon exits with one line on stderr and writes nothing). Empty: /run/handd
+  # (systemd's RuntimeDirectory) for ltc2605, the control socket's folder for simulated.
+  lock_dir: ""
 
 actuator:
   # the I2C bus of the DAC board (N of /dev/i2c-N) and its 7-bit address (0x41: CA0-CA2 floating; one of
@@ -162,6 +166,11 @@ control:
   allowed_uids: []
   allowed_gids: []
   socket_mode: 0660
+  # connections served at once (watchers included). `handctl stop`, `status` and `ping` are answered even
+  # beyond it: the emergency stop can never be locked out by watchers or idle connections
+  max_clients: 8
+  # connections that have not sent a request yet; one more closes the oldest of them
+  max_waiting: 8
 
 log:
   # auto: JSON lines unless stdout is a terminal (journald keeps them); json; console

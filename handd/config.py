@@ -68,6 +68,11 @@ class HardwareConfig:
     driver: Literal["ltc2605", "simulated"] = setting(
         "ltc2605", "ltc2605 (smbus2 on /dev/i2c-N) or simulated (the in-package fake LTC2605)"
     )
+    lock_dir: str = setting(
+        "",
+        "folder of the bus lock i2c-<bus>-0x<address>.lock (one daemon per DAC board); empty: /run/handd "
+        "for ltc2605, the control socket's folder for simulated",
+    )
 
 
 @dataclass(frozen=True)
@@ -150,4 +155,5 @@ def _resolve_paths(config: Config, base: Path) -> Config:
         config.model, path=absolute(config.model.path), speaker_path=absolute(config.model.speaker_path)
     )
     decision = dataclasses.replace(config.decision, enrollment=absolute(config.decision.enrollment))
-    return dataclasses.replace(config, audio=audio, model=model, decision=decision)
+    hardware = dataclasses.replace(config.hardware, lock_dir=absolute(config.hardware.lock_dir))
+    return dataclasses.replace(config, audio=audio, model=model, decision=decision, hardware=hardware)

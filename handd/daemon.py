@@ -15,6 +15,7 @@ import os
 import signal
 import sys
 import time
+import traceback
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ from handd.config import DEFAULT_CONFIG, Config, load_config
 from handd.errors import ConfigError, ControlError, HanddError, ModelError
 from handd.hand import i2c_node
 from handd.hand.actuator import Actuator
+from handd.hand.buslock import BusLock, lock_path
 from handd.hand.controller import Controller
 from handd.hand.facade import Hand
 from handd.hand.gestures import GestureMachine
@@ -36,10 +38,11 @@ from handd.listen.speaker import SpeakerEncoder
 from handd.listen.trigger import Trigger, Window
 from handd.listen.wearer import Wearer
 from handd.ops import unit
-from handd.ops.control import ControlServer
+from handd.ops.control import ControlServer, check_socket_free
 from handd.ops.notify import Notifier
 
 RELAX_DEADLINE_S = 1.0
+RELAX_LOCK_WAIT_S = 2.0
 EXIT_OK, EXIT_ERROR, EXIT_CONFIG = 0, 1, 2
 
 
@@ -73,6 +76,8 @@ class Pipeline:
     socket_path: Path | None
     flush_each_chunk: bool = False
     clock: AudioClock = dataclasses.field(default_factory=AudioClock)
+    failure: str | None = None
+    """Why the run failed, in one line (for stderr), or None."""
 
     async def run(self) -> int:
         config, emit, clock = self.config, self.emit, self.clock
@@ -97,7 +102,9 @@ class Pipeline:
                 model = await asyncio.to_thread(_load_model, config, emit)
             except ModelError as error:
                 emit({"event": "model_error", **error.context()})
-                return EXIT_CONFIG
+                self.failure = str(error)
+                exit_code = EXIT_CONFIG
+                return exit_code
             speaker = await asyncio.to_thread(_load_speaker, config, emit)
             wearer = Wearer(config.decision, config.enroll, model, emit, speaker)
             await asyncio.to_thread(wearer.load)
@@ -124,7 +131,14 @@ class Pipeline:
                         hand.fault(f"internal error: {error!r}") if hand else None
                     ),
                 )
-                await server.start()
+                try:
+                    await server.start()
+                except HanddError as error:
+                    emit({"event": "crash", **error.context()})
+                    self.failure = str(error)
+                    server = None
+                    exit_code = EXIT_ERROR
+                    return exit_code
             emit({"event": "ready", "model": str(config.model.path), "state": hand.gestures.state})
             self.notifier.ready()
             self.notifier.status(f"state {hand.gestures.state}")
@@ -137,6 +151,8 @@ class Pipeline:
         except* Exception as group_error:
             for failure in group_error.exceptions:
                 emit({"event": "crash", **_describe(failure)})
+            first = group_error.exceptions[0]
+            self.failure = str(first) if isinstance(first, HanddError) else _one_line(first)
             exit_code = EXIT_ERROR
         finally:
             self.notifier.stopping()
@@ -332,7 +348,23 @@ def _load_model(config: Config, emit: logs.Emitter) -> Classifier:
 def _describe(failure: BaseException) -> dict[str, Any]:
     if isinstance(failure, HanddError):
         return failure.context()
-    return {"error": type(failure).__name__, "message": str(failure)}
+    return {
+        "error": type(failure).__name__,
+        "message": str(failure),
+        "traceback": traceback.format_exception(failure)[-4:],
+    }
+
+
+def _one_line(failure: BaseException) -> str:
+    return f"internal error: {type(failure).__name__}: {failure}"
+
+
+def fatal(prog: str, message: str) -> None:
+    """The one stderr line of a fatal error (what `systemctl status` shows). Never raises: stderr may be
+    as broken as stdout."""
+    text = " ".join(str(message).split())  # one line, whatever the message held
+    with contextlib.suppress(OSError, ValueError):
+        print(f"{prog}: {text}", file=sys.stderr, flush=True)
 
 
 def _request_stop(stop: asyncio.Event, emit: logs.Emitter, signum: int) -> None:
@@ -387,14 +419,27 @@ def _configure_logs(config: Config | None) -> None:
 
 
 def main_run(config_path: Path | None, socket_path: Path | None) -> int:
-    """`handd run`: the daemon as systemd starts it."""
+    """`handd run`: the daemon as systemd starts it.
+
+    Every fatal error ends with exactly one line on stderr (`fatal`) and an exit code the `stopped` record
+    (when the pipeline started) carries too: 2 for a config or model error, 1 for anything else.
+    """
     logs.configure()
     emit = logs.Emitter()
+    try:
+        return _run(config_path, socket_path, emit)
+    except Exception as error:  # a bug outside the pipeline: one line here, the details in the record
+        emit({"event": "crash", **_describe(error)})
+        fatal("handd", _one_line(error))
+        return EXIT_ERROR
+
+
+def _run(config_path: Path | None, socket_path: Path | None, emit: logs.Emitter) -> int:
     try:
         config = load_config(config_path or DEFAULT_CONFIG)
     except ConfigError as error:
         emit({"event": "config_error", **error.context()})
-        print(f"handd: {error}", file=sys.stderr)
+        fatal("handd", str(error))
         return EXIT_CONFIG
     _configure_logs(config)
     problem = unit_problem(config)
@@ -407,19 +452,42 @@ def main_run(config_path: Path | None, socket_path: Path | None) -> int:
                 "message": problem,
             }
         )
-        print(f"handd: {problem}", file=sys.stderr)
+        fatal("handd", problem)
         return EXIT_CONFIG
     clock = AudioClock()
+    path = socket_path or Path(config.control.socket_path)
+    lock: BusLock | None = None
     try:
         source = open_source(config, emit)  # a bad recording fails here, before the bus is touched
+        check_socket_free(path)  # a second daemon on this socket stops here, before the bus too
+        lock = BusLock.acquire(bus_lock_path(config, path))  # and one on this board, here
+        emit({"event": "bus_locked", "lock": str(lock.path)})
         bus = open_bus(config, clock.now, emit)
     except HanddError as error:
+        if lock is not None:
+            lock.release()
         emit({"event": "crash", **error.context()})
-        print(f"handd: {error}", file=sys.stderr)
+        fatal("handd", str(error))
         return EXIT_ERROR
-    path = socket_path or Path(config.control.socket_path)
     pipeline = Pipeline(config, source, bus, emit, Notifier.from_env(), path, clock=clock)
-    return asyncio.run(pipeline.run())
+    try:
+        exit_code = asyncio.run(pipeline.run())
+    finally:
+        lock.release()  # after the final relax: nobody else may write before it
+    if pipeline.failure is not None:
+        fatal("handd", pipeline.failure)
+    return exit_code
+
+
+def bus_lock_path(config: Config, socket_path: Path | None) -> Path:
+    """The lock file of the configured DAC board (see `handd.hand.buslock.lock_path`)."""
+    return lock_path(
+        config.hardware.lock_dir,
+        config.hardware.driver == "simulated",
+        config.actuator.i2c_bus,
+        config.actuator.address,
+        socket_path,
+    )
 
 
 def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> int:
@@ -449,7 +517,10 @@ def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> 
     pipeline = Pipeline(
         config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock
     )
-    return asyncio.run(pipeline.run())
+    exit_code = asyncio.run(pipeline.run())
+    if pipeline.failure is not None:
+        fatal("handd replay", pipeline.failure)
+    return exit_code
 
 
 def main_relax(config_path: Path | None) -> int:
@@ -457,13 +528,24 @@ def main_relax(config_path: Path | None) -> int:
 
     Closes the gap when the daemon was killed without its own shutdown (SIGKILL by the watchdog, the OOM
     killer): the board would otherwise hold its last codes until the next start relaxes it.
+    It takes the board's bus lock first (waiting up to `RELAX_LOCK_WAIT_S` for a dying daemon to let go):
+    a board another live daemon drives is left alone, since relaxing it would drop that daemon's grip.
+    A lock that cannot even be opened does not stop the relax: this is the last safety net.
     """
+    from handd.errors import BusLockError
     from handd.hand.ltc2605 import ALL, WRITE_UPDATE, frame
 
     logs.configure()
     emit = logs.Emitter()
+    lock: BusLock | None = None
     try:
         config = load_config(config_path or DEFAULT_CONFIG)
+        try:
+            lock = BusLock.acquire(bus_lock_path(config, Path(config.control.socket_path)), RELAX_LOCK_WAIT_S)
+        except BusLockError as error:
+            if error.held:
+                raise
+            emit({"event": "bus_lock_unavailable", **error.context()})
         bus = open_bus(config, lambda: 0.0, emit)
         try:
             relax = frame(WRITE_UPDATE, ALL, 0)
@@ -472,7 +554,10 @@ def main_relax(config_path: Path | None) -> int:
             bus.close()
     except HanddError as error:
         emit({"event": "relax_failed", **error.context()})
-        print(f"handd relax: {error}", file=sys.stderr)
+        fatal("handd relax", str(error))
         return EXIT_ERROR
+    finally:
+        if lock is not None:
+            lock.release()
     emit({"event": "relaxed", "address": config.actuator.address})
     return EXIT_OK

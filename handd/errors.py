@@ -8,6 +8,7 @@
     +-- DeviceError                 hardware trouble
     |   +-- CaptureError            the microphone vanished or cannot be opened (device)
     |   +-- I2CError                a failed I2C transfer (errno, address, step)
+    |   +-- BusLockError            another daemon holds the DAC board's bus lock (path, holder pid)
     +-- ControlError                a control request refused or malformed (code)
     +-- TrainingError               bad training data or settings (path)
 
@@ -112,6 +113,22 @@ class I2CError(DeviceError):
 
     def context(self) -> dict[str, Any]:
         return {**super().context(), "step": self.step, "address": self.address, "errno": self.errno}
+
+
+class BusLockError(DeviceError):
+    """The exclusive lock on one I2C bus + address is held by another process, or cannot be taken."""
+
+    code = "bus_locked"
+
+    def __init__(self, path: str, message: str, held: bool, holder_pid: int | None = None) -> None:
+        self.path = path
+        self.held = held
+        """True: another process holds the lock; False: the lock file could not be opened or locked."""
+        self.holder_pid = holder_pid
+        super().__init__(f"{path}: {message}")
+
+    def context(self) -> dict[str, Any]:
+        return {**super().context(), "lock": self.path, "held": self.held, "holder_pid": self.holder_pid}
 
 
 class ControlError(HanddError):

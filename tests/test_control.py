@@ -368,7 +368,7 @@ def test_too_many_clients_are_turned_away(sock_dir: Path, hand: FakeHand) -> Non
         third = Client(thread.path)
         # The server may answer and close before the request is written: the reply is still there to read.
         with contextlib.suppress(BrokenPipeError, ConnectionResetError):
-            third.send({"op": "stop"})
+            third.send({"op": "override", "pose": "four"})
         reply = third.recv()
         assert reply is not None and reply["error"] == "too_many_clients"
         assert third.recv() is None
@@ -378,6 +378,62 @@ def test_too_many_clients_are_turned_away(sock_dir: Path, hand: FakeHand) -> Non
         fourth = Client(thread.path)
         assert fourth.ask({"op": "ping"})["ok"]
         for client in (second, third, fourth):
+            client.close()
+    finally:
+        thread.stop()
+
+
+def test_stop_and_status_get_through_any_number_of_watchers_and_idle_sockets(
+    sock_dir: Path, hand: FakeHand
+) -> None:
+    settings = ControlSettings(socket_path=str(sock_dir / "c.sock"), max_clients=3, max_waiting=4)
+    thread = ServerThread(settings, hand)
+    held: list[Client] = []
+    try:
+        hand.state, hand.pose = "override", [1.0] * 5
+        for _ in range(settings.max_clients):
+            watcher = Client(thread.path)
+            assert watcher.ask({"op": "watch"})["ok"]
+            held.append(watcher)
+        held.extend(Client(thread.path) for _ in range(3 * settings.max_waiting))  # idle: never send
+        assert wait_for(lambda: thread.server.connections == settings.max_clients)
+        for _ in range(3):  # repeatedly, and each on a fresh connection, as `handctl stop` does
+            stop = Client(thread.path)
+            reply = stop.ask({"op": "stop", "id": 1})
+            assert reply["ok"] and reply["id"] == 1 and reply["state"] == "stopped"
+            assert stop.recv() is None  # one request beyond the limit, then closed
+            stop.close()
+            look = Client(thread.path)
+            assert look.ask({"op": "status"})["status"]["state"] == "stopped"
+            look.close()
+        assert hand.requests.count(("stop", {})) == 3 and hand.pose == [0.0] * 5
+        busy = Client(thread.path)
+        with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+            busy.send({"op": "arm"})
+        reply = busy.recv()
+        assert reply is not None and reply["error"] == "too_many_clients"  # only stop/status/ping
+        busy.close()
+        assert ("arm", {}) not in hand.requests
+        assert thread.events("control_evicted")  # the oldest idle sockets were closed
+        assert len(thread.server._waiting) <= settings.max_waiting
+    finally:
+        for client in held:
+            client.close()
+        thread.stop()
+
+
+def test_an_idle_socket_is_closed_for_a_newcomer_oldest_first(sock_dir: Path, hand: FakeHand) -> None:
+    settings = ControlSettings(socket_path=str(sock_dir / "c.sock"), max_waiting=2)
+    thread = ServerThread(settings, hand)
+    try:
+        first, second = Client(thread.path), Client(thread.path)
+        assert wait_for(lambda: len(thread.server._waiting) == 2)
+        third = Client(thread.path)
+        reply = first.recv()  # the oldest is told why, then closed
+        assert reply is not None and reply["error"] == "too_many_clients"
+        assert first.recv() is None
+        assert second.ask({"op": "ping"})["ok"] and third.ask({"op": "ping"})["ok"]
+        for client in (first, second, third):
             client.close()
     finally:
         thread.stop()

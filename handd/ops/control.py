@@ -16,6 +16,13 @@ daemon emits, a fresh snapshot every ``watch_status_interval_s``, and ``{"event"
 "dropped": N}`` when a slow reader made the daemon drop N records; it ends when the client leaves. Lines
 the client sends after ``watch`` are read and ignored.
 
+The emergency stop always gets through (DESIGN.md): the client limit (``max_clients``) is applied after a
+connection's first request is read, and a first request in `PRIORITY_OPS` (``stop``, ``status``, ``ping``)
+is answered even beyond the limit (that one request, then the connection is closed). Connections that
+have sent nothing yet hold no slot; at most ``max_waiting`` of them are kept, and one more closes the
+oldest, so idle sockets cannot fill the server either. Watchers are never evicted: a technician's view
+stays up, and the stop does not need their slots.
+
 Safety: nothing reaches the hand unless it parsed (`parse_request`, pure) into a known op with valid
 arguments. Malformed input gets an error reply and a ``control_bad_request`` record, a line longer than
 ``max_line_bytes`` gets ``line_too_long`` and the connection is closed (never buffered unbounded), a client
@@ -81,6 +88,8 @@ ENROLL_TAKES = (3, 20)
 """Takes per word a guided enrollment may ask for (the issue's floor: at least 3)."""
 ENROLL_MAX_WORDS = 16
 ENROLL_MAX_FREE_SPEECH_S = 60.0
+PRIORITY_OPS = frozenset({"stop", "status", "ping"})
+"""Answered whatever the client limit: the emergency stop, and the requests that show it took effect."""
 ERROR_CODES = (
     "line_too_long",
     "not_utf8",
@@ -117,7 +126,18 @@ class ControlSettings:
     max_line_bytes: int = setting(
         4096, "longest request line in bytes; longer closes the connection", min=64, max=1 << 20
     )
-    max_clients: int = setting(8, "connections served at once (watchers included)", min=1, max=256)
+    max_clients: int = setting(
+        8,
+        "connections served at once (watchers included); stop, status and ping are answered beyond it",
+        min=1,
+        max=256,
+    )
+    max_waiting: int = setting(
+        8,
+        "connections that have not sent a request yet; one more closes the oldest of them",
+        min=1,
+        max=256,
+    )
     watch_queue: int = setting(
         256,
         "records buffered per watcher (the daemon's Broadcast size); then the oldest are dropped",
@@ -401,6 +421,31 @@ def peer_allowed(peer: Peer, settings: ControlSettings, own_uid: int, own_gid: i
 # ----------------------------------------------------------------------------------------------- server
 
 
+def check_socket_free(path: Path) -> bool:
+    """Raise `ControlError` (``socket_in_use``) if a daemon listens on ``path``, or (``socket_error``) if
+    ``path`` is something other than a socket. True: nothing is there; False: a stale socket file is.
+
+    The daemon calls it before it touches the bus, so a second daemon on the same socket writes nothing.
+    """
+    try:
+        info = os.lstat(path)
+    except FileNotFoundError:
+        return True
+    except OSError as error:
+        raise ControlError("socket_error", f"cannot inspect {path}: {error.strerror}") from error
+    if not stat.S_ISSOCK(info.st_mode):
+        raise ControlError("socket_error", f"{path} exists and is not a socket; not removing it")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        probe.settimeout(0.5)
+        probe.connect(str(path))
+    except OSError:
+        return False
+    finally:
+        probe.close()
+    raise ControlError("socket_in_use", f"another daemon is listening on {path}")
+
+
 class _Closed(Exception):
     """The connection is over (the client left, or the server closed it after an error)."""
 
@@ -432,6 +477,7 @@ class ControlServer:
         self._inode: tuple[int, int] | None = None
         self._handlers: set[asyncio.Task[None]] = set()
         self._writers: set[asyncio.StreamWriter] = set()
+        self._waiting: deque[asyncio.StreamWriter] = deque()  # connected, no request yet; oldest first
         self._uid = os.getuid()
         self._gid = os.getgid()
         self.connections = 0
@@ -478,22 +524,8 @@ class ControlServer:
 
     @staticmethod
     def _remove_stale(path: Path) -> None:
-        try:
-            info = os.lstat(path)
-        except FileNotFoundError:
-            return
-        if not stat.S_ISSOCK(info.st_mode):
-            raise ControlError("socket_error", f"{path} exists and is not a socket; not removing it")
-        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        try:
-            probe.settimeout(0.5)
-            probe.connect(str(path))
-        except OSError:
+        if not check_socket_free(path):
             path.unlink(missing_ok=True)  # nobody listens: left behind by a daemon that died
-            return
-        finally:
-            probe.close()
-        raise ControlError("socket_in_use", f"another daemon is listening on {path}")
 
     async def close(self) -> None:
         """Stop listening, end every connection, remove the socket file if it is still ours."""
@@ -533,15 +565,13 @@ class ControlServer:
                 self.emit({"event": "control_refused", **peer.record(), "reason": "peer not allowed"})
                 await self._reply_error(writer, None, "permission_denied", "this user may not control handd")
                 return
+            first = await self._first_line(reader, writer, peer)
             if self.connections >= self.settings.max_clients:
-                self.emit({"event": "control_busy", **peer.record(), "clients": self.connections})
-                await self._reply_error(
-                    writer, None, "too_many_clients", f"{self.connections} clients connected already"
-                )
+                await self._over_the_limit(writer, peer, first)
                 return
             self.connections += 1
             try:
-                await self._serve(reader, writer, peer)
+                await self._serve(reader, writer, peer, first)
             finally:
                 self.connections -= 1
         except _Closed:
@@ -556,9 +586,69 @@ class ControlServer:
                 self._handlers.discard(task)
             self._writers.discard(writer)
 
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, peer: Peer) -> None:
+    async def _first_line(
+        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, peer: Peer
+    ) -> bytes:
+        """The connection's first non-blank line; meanwhile it waits among the ``max_waiting`` newest."""
+        self._waiting.append(writer)
+        while len(self._waiting) > self.settings.max_waiting:
+            oldest = self._waiting.popleft()
+            self.emit({"event": "control_evicted", "reason": "no request yet", "waiting": len(self._waiting)})
+            with contextlib.suppress(Exception):
+                oldest.write(
+                    encode(
+                        {
+                            "ok": False,
+                            "error": "too_many_clients",
+                            "message": "closed: connected without a request while others were waiting",
+                        }
+                    )
+                )
+            oldest.close()  # its handler sees the end of the stream and leaves
+        try:
+            while True:
+                line = (await self._read_line(reader, writer, peer)).removesuffix(b"\n")
+                if line.strip():
+                    return line
+        finally:
+            with contextlib.suppress(ValueError):
+                self._waiting.remove(writer)
+
+    async def _over_the_limit(self, writer: asyncio.StreamWriter, peer: Peer, line: bytes) -> None:
+        """Every slot is taken: a priority request is answered (once), anything else is turned away."""
+        try:
+            request: Request | None = parse_request(line, self.settings.max_line_bytes)
+        except ControlError:
+            request = None
+        served = request is not None and request.op in PRIORITY_OPS
+        self.emit(
+            {
+                "event": "control_busy",
+                **peer.record(),
+                "clients": self.connections,
+                "op": request.op if request is not None else None,
+                "served": served,
+            }
+        )
+        if request is not None and served:
+            await self._send(writer, self._answer(request, peer))
+            return
+        await self._reply_error(
+            writer,
+            request.id if request is not None else None,
+            "too_many_clients",
+            f"{self.connections} clients connected already (stop, status and ping still get through)",
+        )
+
+    async def _serve(
+        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, peer: Peer, first: bytes
+    ) -> None:
+        pending: bytes | None = first
         while True:
-            line = (await self._read_line(reader, writer, peer)).removesuffix(b"\n")
+            if pending is not None:
+                line, pending = pending, None
+            else:
+                line = (await self._read_line(reader, writer, peer)).removesuffix(b"\n")
             if not line.strip():
                 continue
             try:
@@ -736,12 +826,14 @@ __all__ = [
     "ERROR_CODES",
     "HAND_OPS",
     "OPS",
+    "PRIORITY_OPS",
     "ControlServer",
     "ControlSettings",
     "HandControl",
     "Peer",
     "RecordSource",
     "Request",
+    "check_socket_free",
     "encode",
     "number",
     "parse_pose",

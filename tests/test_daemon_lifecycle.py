@@ -1,0 +1,168 @@
+"""Issue 13, items 5 and 8: fatal errors reach stderr in one line with the real exit code; one daemon per
+DAC board (a bus lock taken before the first DAC write; a second daemon writes nothing)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from daemon_helpers import HANDD, MODEL, env, records
+from live_helpers import Daemon, dac_codes, error_lines, live_config, remove, short_dir
+
+from handd.errors import BusLockError
+from handd.hand.buslock import BusLock, lock_path
+
+pytestmark = pytest.mark.slow  # each test starts one to three daemons (a model load each)
+
+
+@pytest.fixture
+def folder() -> Iterator[Path]:
+    path = short_dir()
+    yield path
+    remove(path)
+
+
+def _run(config: Path, sock: Path, timeout_s: float = 90) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [*HANDD, "run", "--config", str(config), "--socket", str(sock)],
+        capture_output=True, text=True, timeout=timeout_s, env=env(),
+    )  # fmt: skip
+
+
+def test_a_corrupt_model_is_one_stderr_line_and_the_stopped_record_has_exit_code_2(folder: Path) -> None:
+    model = folder / "kws.tflite"
+    model.write_bytes(b"TFL3 this is not a flatbuffer" * 10)
+    (folder / "kws.json").write_text(MODEL.with_suffix(".json").read_text())
+    result = _run(live_config(folder, model={"path": str(model)}), folder / "c.sock")
+    assert result.returncode == 2
+    lines = error_lines(result.stderr)
+    assert len(lines) == 1 and lines[0].startswith("handd: ") and str(model) in lines[0], result.stderr
+    stopped = [r for r in records(result.stdout) if r["event"] == "stopped"]
+    assert [r["exit_code"] for r in stopped] == [2]
+
+
+def test_a_missing_model_is_one_stderr_line(folder: Path) -> None:
+    result = _run(live_config(folder, model={"path": str(folder / "none.tflite")}), folder / "c.sock")
+    assert result.returncode == 2
+    lines = error_lines(result.stderr)
+    assert len(lines) == 1 and "none.tflite" in lines[0] and "no such model file" in lines[0]
+
+
+def test_a_config_error_is_one_stderr_line(folder: Path) -> None:
+    config = folder / "bad.yaml"
+    config.write_text("audio:\n  sorce: wav\n")
+    result = _run(config, folder / "c.sock")
+    assert result.returncode == 2
+    lines = error_lines(result.stderr)
+    assert len(lines) == 1 and lines[0].startswith("handd: audio.sorce: unknown key"), result.stderr
+
+
+def test_a_socket_in_use_is_one_line_and_the_second_daemon_never_touches_its_board(folder: Path) -> None:
+    first = Daemon(live_config(folder), folder / "c.sock")
+    try:
+        first.wait_ready()
+        other = short_dir()
+        try:  # its own bus lock: only the socket is shared
+            config = live_config(other, hardware={"driver": "simulated", "lock_dir": str(other)})
+            second = _run(config, folder / "c.sock")
+        finally:
+            remove(other)
+        assert second.returncode == 1
+        lines = error_lines(second.stderr)
+        assert len(lines) == 1 and "another daemon is listening on" in lines[0], second.stderr
+        assert not [r for r in records(second.stdout) if r["event"] == "dac"]
+        assert first.process.poll() is None
+    finally:
+        assert first.stop() == 0
+
+
+def test_two_daemons_on_one_board_the_second_exits_with_one_line_and_writes_nothing(folder: Path) -> None:
+    first = Daemon(live_config(folder), folder / "a.sock")
+    try:
+        first.wait_ready()
+        second = _run(live_config(folder), folder / "b.sock")  # another socket, the same board
+        assert second.returncode == 1
+        lines = error_lines(second.stderr)
+        assert len(lines) == 1, second.stderr
+        assert "simulated-i2c-1-0x41.lock" in lines[0] and f"pid {first.process.pid}" in lines[0]
+        assert not [r for r in records(second.stdout) if r["event"] == "dac"]
+        assert first.process.poll() is None
+    finally:
+        assert first.stop() == 0
+    recs = first.out.records()
+    assert any(r["event"] == "bus_locked" for r in recs)
+    final = dac_codes(recs)
+    assert len(final) == 8 and set(final.values()) == {0}
+    # The lock died with its holder: the next daemon starts.
+    third = Daemon(live_config(folder), folder / "b.sock")
+    try:
+        third.wait_ready()
+    finally:
+        assert third.stop() == 0
+
+
+def test_the_lock_is_taken_before_the_first_dac_write(folder: Path) -> None:
+    daemon = Daemon(live_config(folder), folder / "a.sock")
+    try:
+        daemon.wait_ready()
+    finally:
+        daemon.stop()
+    events = [r["event"] for r in daemon.out.records()]
+    assert events.index("bus_locked") < events.index("dac")
+
+
+def test_bus_lock_paths() -> None:
+    assert lock_path("", False, 7, 0x41, Path("/tmp/x/c.sock")) == Path("/run/handd/i2c-7-0x41.lock")
+    assert lock_path("", True, 1, 0x41, Path("/tmp/x/c.sock")) == Path("/tmp/x/simulated-i2c-1-0x41.lock")
+    assert lock_path("/var/lock", False, 1, 0x42, None) == Path("/var/lock/i2c-1-0x42.lock")
+
+
+def test_bus_lock_excludes_a_second_holder_and_names_the_first(folder: Path) -> None:
+    path = folder / "i2c-1-0x41.lock"
+    first = BusLock.acquire(path)
+    try:
+        code = (
+            "import sys; from pathlib import Path; from handd.hand.buslock import BusLock\n"
+            "from handd.errors import BusLockError\n"
+            f"try:\n    BusLock.acquire(Path({str(path)!r}), wait_s=0.2)\n"
+            "except BusLockError as e:\n    print(e.held, e.holder_pid); sys.exit(3)\n"
+        )
+        result = subprocess.run(
+            [*HANDD[:1], "-c", code], capture_output=True, text=True, timeout=30, env=env()
+        )
+        assert result.returncode == 3 and result.stdout.split() == ["True", str(os.getpid())]
+    finally:
+        first.release()
+    again = BusLock.acquire(path)  # released: free again
+    again.release()
+
+
+def test_an_unusable_lock_folder_is_a_clear_error(folder: Path) -> None:
+    blocker = folder / "file"
+    blocker.write_text("")
+    with pytest.raises(BusLockError) as caught:
+        BusLock.acquire(blocker / "i2c-1-0x41.lock")
+    assert not caught.value.held and "hardware.lock_dir" in str(caught.value)
+
+
+def test_relax_leaves_a_board_another_daemon_drives_alone(folder: Path) -> None:
+    config = live_config(folder, control={"socket_path": str(folder / "a.sock")})
+    daemon = Daemon(config, folder / "a.sock")
+    try:
+        daemon.wait_ready()
+        result = subprocess.run(
+            [*HANDD, "relax", "--config", str(config)], capture_output=True, text=True, timeout=60, env=env()
+        )
+    finally:
+        daemon.stop()
+    assert result.returncode == 1
+    assert len(error_lines(result.stderr)) == 1 and "one daemon per board" in result.stderr
+    assert not [r for r in records(result.stdout) if r.get("event") == "relaxed"]
+    alone = subprocess.run(
+        [*HANDD, "relax", "--config", str(config)], capture_output=True, text=True, timeout=60, env=env()
+    )
+    assert alone.returncode == 0, alone.stderr
+    assert records(alone.stdout)[-1]["event"] == "relaxed"
