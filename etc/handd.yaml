@@ -175,3 +175,11 @@ control:
 log:
   # auto: JSON lines unless stdout is a terminal (journald keeps them); json; console
   format: auto
+  # Flood limit on routine per-request records (the control socket's control_request, control, refused,
+  # and override/release gestures): routine_burst per user and op and routine_total of all kinds are written
+  # per routine_interval_s window; the rest are counted in one records_suppressed summary per window.
+  # Safety records (fault, ontime_limit, thermal_cutback, stop, i2c_*, ...) are never limited, and journald
+  # (10,000 messages per 30 s per service by default, then it drops everything) is never pushed to its limit.
+  routine_interval_s: 10.0
+  routine_burst: 20
+  routine_total: 100

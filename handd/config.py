@@ -21,6 +21,7 @@ from handd.listen.capture import CaptureSettings
 from handd.listen.classifier import DEFAULT_MODEL
 from handd.listen.decision import DecisionSettings
 from handd.listen.enroll_session import EnrollSettings
+from handd.listen.features import SAMPLE_RATE
 from handd.listen.speaker import DEFAULT_SPEAKER_MODEL
 from handd.listen.trigger import TriggerSettings
 from handd.ops.control import ControlSettings
@@ -33,15 +34,41 @@ DEFAULT_CONFIG = Path("/etc/handd/handd.yaml")
 class AudioConfig:
     """Where the audio comes from."""
 
-    source: Literal["microphone", "wav"] = setting("microphone", "microphone (PyAudio) or wav (a recording)")
-    wav_path: str = setting("", "the recording for source: wav (relative to this file)")
+    source: Literal["microphone", "wav", "stalling"] = setting(
+        "microphone",
+        "microphone (PyAudio), wav (a recording), or stalling (the recording, stopping for stall_for_s "
+        "after stall_after_s of audio: fault injection for tests)",
+    )
+    wav_path: str = setting("", "the recording for source: wav or stalling (relative to this file)")
     loop: bool = setting(False, "source: wav starts again at its end")
     realtime: bool = setting(True, "source: wav is paced in real time (false: as fast as possible)")
     capture: CaptureSettings = setting(default_factory=CaptureSettings, doc="microphone settings")
+    stall_s: float = setting(
+        2.0,
+        "live operation: no audio for this long (wall clock) relaxes the hand and reports a fault until "
+        "audio returns, s",
+        min=0.2,
+        max=30.0,
+    )
+    stall_after_s: float = setting(1.0, "source: stalling: audio before the stall, s", min=0.0, max=86_400.0)
+    stall_for_s: float = setting(
+        0.0,
+        "source: stalling: wall-clock length of the stall, s (0: until the daemon stops)",
+        min=0.0,
+        max=86_400.0,
+    )
 
     def check(self, key_path: str) -> None:
-        if self.source == "wav" and not self.wav_path:
-            raise ConfigError(f"{key_path}.wav_path", "is required when source is wav")
+        if self.source in ("wav", "stalling") and not self.wav_path:
+            raise ConfigError(f"{key_path}.wav_path", f"is required when source is {self.source}")
+        chunk_s = self.capture.chunk_samples / SAMPLE_RATE
+        if self.stall_s < 2 * chunk_s:
+            raise ConfigError(
+                f"{key_path}.stall_s",
+                f"{self.stall_s} is shorter than two chunks of audio ({2 * chunk_s:.2f} s): it would fault "
+                "between ordinary chunks",
+                self.stall_s,
+            )
 
 
 @dataclass(frozen=True)
@@ -73,11 +100,31 @@ class HardwareConfig:
         "folder of the bus lock i2c-<bus>-0x<address>.lock (one daemon per DAC board); empty: /run/handd "
         "for ltc2605, the control socket's folder for simulated",
     )
+    simulated_record: str = setting(
+        "", "simulated: also append every latched DAC value to this file (JSON lines; for tests)"
+    )
 
 
 @dataclass(frozen=True)
 class LogConfig:
+    """The records on stdout (journald), and the flood limit on routine per-request records."""
+
     format: Literal["auto", "json", "console"] = setting("auto", "auto: JSON unless stdout is a TTY")
+    routine_interval_s: float = setting(
+        10.0,
+        "window of the routine-record limit; one records_suppressed summary per window, s",
+        min=0.5,
+        max=3600.0,
+    )
+    routine_burst: int = setting(
+        20,
+        "routine records (control requests, per user and op) written in full per window",
+        min=1,
+        max=100_000,
+    )
+    routine_total: int = setting(
+        100, "routine records of all kinds written in full per window", min=1, max=1_000_000
+    )
 
 
 @dataclass(frozen=True)
@@ -155,5 +202,9 @@ def _resolve_paths(config: Config, base: Path) -> Config:
         config.model, path=absolute(config.model.path), speaker_path=absolute(config.model.speaker_path)
     )
     decision = dataclasses.replace(config.decision, enrollment=absolute(config.decision.enrollment))
-    hardware = dataclasses.replace(config.hardware, lock_dir=absolute(config.hardware.lock_dir))
+    hardware = dataclasses.replace(
+        config.hardware,
+        lock_dir=absolute(config.hardware.lock_dir),
+        simulated_record=absolute(config.hardware.simulated_record),
+    )
     return dataclasses.replace(config, audio=audio, model=model, decision=decision, hardware=hardware)

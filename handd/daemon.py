@@ -4,6 +4,12 @@ Start-up order: open the I2C bus and relax every channel, load and check the mod
 then tell systemd READY=1. Shutdown order (SIGTERM, SIGINT, end of a replay, any unhandled error, a stalled
 actuator loop): stop capture, relax every channel (deadline), close the bus, close the socket, exit.
 Pipeline time is audio time (`AudioClock`), so `handd replay` makes the same decisions as live operation.
+
+Safety time: in live operation (`handd run`, ``Pipeline.live``) the hand's guards (slew, thermal model,
+on-time limit, the actuator's rate limit) run on the monotonic clock: a `_guard` task ticks the hand every
+`SAFETY_TICK_S` whatever the audio does, and faults it (relaxed) when no audio has come for
+``audio.stall_s``, until audio returns (`Hand.audio_stalled`). The systemd watchdog is only fed while that
+task ticks. Replay keeps everything on audio time, ticked once per chunk, so its decisions stay the same.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ from handd.hand.controller import Controller
 from handd.hand.facade import Hand
 from handd.hand.gestures import GestureMachine
 from handd.hand.ltc2605 import FakeLTC2605, I2CBus, SMBusI2C
-from handd.listen.capture import AudioSource, PyAudioSource, WavSource
+from handd.listen.capture import AudioSource, PyAudioSource, StallingSource, WavSource
 from handd.listen.classifier import Classifier
 from handd.listen.decision import Accepted, Decider, DecisionSettings
 from handd.listen.features import SAMPLE_RATE
@@ -42,6 +48,8 @@ from handd.ops.control import ControlServer, check_socket_free
 from handd.ops.notify import Notifier
 
 RELAX_DEADLINE_S = 1.0
+SAFETY_TICK_S = 0.05  # the guards step at 20 Hz on the monotonic clock in live operation
+GUARD_STALE_S = 1.0  # the watchdog is not fed once the guard has not ticked for this long
 RELAX_LOCK_WAIT_S = 2.0
 EXIT_OK, EXIT_ERROR, EXIT_CONFIG = 0, 1, 2
 
@@ -78,6 +86,8 @@ class Pipeline:
     clock: AudioClock = dataclasses.field(default_factory=AudioClock)
     failure: str | None = None
     """Why the run failed, in one line (for stderr), or None."""
+    live: bool = False
+    """Live operation: the safety guards on the monotonic clock, the audio stall guard (module docstring)."""
 
     async def run(self) -> int:
         config, emit, clock = self.config, self.emit, self.clock
@@ -86,10 +96,16 @@ class Pipeline:
         for signum in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(signum, _request_stop, stop, emit, signum)
         hand: Hand | None = None
+        started = time.monotonic()
+
+        def safety_now() -> float:
+            return time.monotonic() - started
+
+        self._last_audio_wall = self._last_guard_wall = started
         actuator = Actuator(
             self.bus,
             config.actuator,
-            clock=clock.now,
+            clock=safety_now if self.live else clock.now,
             emit=emit,
             on_fault=lambda: hand.fault("i2c") if hand else None,
             heartbeat=self._heartbeat,
@@ -110,15 +126,17 @@ class Pipeline:
             await asyncio.to_thread(wearer.load)
             hand = Hand(
                 GestureMachine(config.gestures),
-                Controller(config.controller, emit=emit),
+                Controller(config.controller, emit=self._stamped(emit) if self.live else emit),
                 actuator,
                 clock.now,
                 emit,
                 model_name=Path(config.model.path).stem,
                 watch_queue=config.control.watch_queue,
+                safety_clock=safety_now if self.live else None,
             )
+            hand.audio_status = self._audio_status
             hand.overruns = lambda: self.source.dropped
-            hand.audio_status = getattr(self.source, "status", None)
+            hand.log_counters = lambda: _log_counters(emit)
             emit.add_listener(hand.watchers.publish)
             if not relaxed:  # the board did not answer at start: nothing may move until it does
                 hand.fault("i2c: the DAC board did not answer at start-up")
@@ -146,6 +164,10 @@ class Pipeline:
                 group.create_task(actuator.run(), name="actuator")
                 group.create_task(self._listen(model, wearer, hand, actuator, stop), name="recognizer")
                 group.create_task(_stop_on(stop, hand), name="shutdown")
+                if self.live:
+                    group.create_task(self._guard(hand, safety_now), name="safety")
+                if emit.limiter is not None:
+                    group.create_task(_flush_summaries(emit), name="log-summaries")
         except* _Shutdown:
             pass
         except* Exception as group_error:
@@ -155,7 +177,8 @@ class Pipeline:
             self.failure = str(first) if isinstance(first, HanddError) else _one_line(first)
             exit_code = EXIT_ERROR
         finally:
-            self.notifier.stopping()
+            with contextlib.suppress(Exception):  # nothing on the way to the relax may stop it
+                self.notifier.stopping()
             with contextlib.suppress(Exception):
                 self.source.close()
             if hand is not None and any(hand.pose):
@@ -163,6 +186,7 @@ class Pipeline:
             await actuator.relax_and_close(RELAX_DEADLINE_S)
             if server is not None:
                 await server.close()
+            emit.flush_summaries(force=True)
             for signum in (signal.SIGTERM, signal.SIGINT):
                 loop.remove_signal_handler(signum)
             emit({"event": "stopped", "exit_code": exit_code, "audio_t": round(clock.now(), 3)})
@@ -176,12 +200,14 @@ class Pipeline:
         decider = Decider(self.config.decision)
         async for chunk in self.source.frames():
             self.clock.advance(len(chunk))
+            self._last_audio_wall = time.monotonic()
             wearer.chunk(chunk, self.clock.now())
             for window in trigger.process(chunk):
                 await self._recognize(window, model, wearer, decider, hand)
             if wearer.finished:
                 await asyncio.to_thread(wearer.finish, self.clock.now())
-            hand.tick(self.clock.now())
+            if not self.live:  # live: the guard task ticks the hand on the monotonic clock
+                hand.tick(self.clock.now())
             if self.flush_each_chunk:
                 await actuator.flush()
             if stop.is_set():
@@ -251,12 +277,49 @@ class Pipeline:
         self.emit(record)
         self.notifier.status(f"state {hand.gestures.state}; last {record.get('word') or '-'}")
 
+    async def _guard(self, hand: Hand, safety_now: Callable[[], float]) -> None:
+        """Live: step the hand on the monotonic clock, and fault it while no audio arrives (stall_s)."""
+        stall_s = self.config.audio.stall_s
+        self._last_audio_wall = time.monotonic()  # the stall clock starts when the pipeline does
+        while True:
+            hand.tick(safety_now())
+            wall = time.monotonic()
+            self._last_guard_wall = wall
+            silent_s = wall - self._last_audio_wall
+            if silent_s >= stall_s:
+                hand.audio_stalled(silent_s)
+            elif hand.stalled_since is not None:
+                hand.audio_resumed()
+            await asyncio.sleep(SAFETY_TICK_S)
+
+    def _stamped(self, emit: logs.Emitter) -> Callable[[dict[str, Any]], None]:
+        """Live: the controller's records carry its safety-clock time as ``safety_t`` and the stream time as
+        ``audio_t``, like every other record."""
+
+        def stamped(record: dict[str, Any]) -> None:
+            emit({**record, "safety_t": record.get("audio_t"), "audio_t": round(self.clock.now(), 3)})
+
+        return stamped
+
+    def _audio_status(self) -> dict[str, Any]:
+        device = getattr(self.source, "status", None)  # the capture device wanted, open and seen
+        return {
+            **(device() if callable(device) else {}),
+            "silent_s": round(time.monotonic() - self._last_audio_wall, 3) if self.live else None,
+            "stall_s": self.config.audio.stall_s,
+        }
+
     _last_watchdog = 0.0
+    _last_audio_wall = 0.0
+    _last_guard_wall = 0.0
 
     def _heartbeat(self) -> None:
-        """Called by the actuator loop: WATCHDOG=1 at a quarter of systemd's timeout (wall time)."""
+        """Called by the actuator loop: WATCHDOG=1 at a quarter of systemd's timeout (wall time), and in live
+        operation only while the guard task ticks (a stuck guard must starve the watchdog)."""
         interval = self.notifier.watchdog_interval_s()
         wall = time.monotonic()
+        if self.live and wall - self._last_guard_wall > GUARD_STALE_S:
+            return
         if interval is not None and wall - self._last_watchdog >= interval / 4:
             self._last_watchdog = wall
             self.notifier.watchdog()
@@ -345,6 +408,19 @@ def _load_model(config: Config, emit: logs.Emitter) -> Classifier:
     return Classifier.load(path, threads, xnnpack)
 
 
+def _log_counters(emit: logs.Emitter) -> dict[str, int]:
+    suppressed = emit.limiter.suppressed_total if emit.limiter is not None else 0
+    return {"log_errors": emit.log_errors, "records_suppressed": suppressed}
+
+
+async def _flush_summaries(emit: logs.Emitter) -> None:
+    """The flood limiter's summaries go out once their window is over, even if nothing else is logged."""
+    interval = emit.limiter.interval_s if emit.limiter is not None else 10.0
+    while True:
+        await asyncio.sleep(min(1.0, interval / 4))
+        emit.flush_summaries()
+
+
 def _describe(failure: BaseException) -> dict[str, Any]:
     if isinstance(failure, HanddError):
         return failure.context()
@@ -380,7 +456,12 @@ async def _stop_on(stop: asyncio.Event, hand: Hand) -> None:
 
 def open_bus(config: Config, clock: Callable[[], float], emit: logs.Emitter) -> I2CBus:
     if config.hardware.driver == "simulated":
-        return FakeLTC2605(address=config.actuator.address, clock=clock, emit=emit)
+        return FakeLTC2605(
+            address=config.actuator.address,
+            clock=clock,
+            emit=emit,
+            record_path=config.hardware.simulated_record or None,
+        )
     bus = SMBusI2C(config.actuator.i2c_bus, config.actuator.address)
     record: dict[str, Any] = {"event": "i2c_open", "device": str(bus.path), "address": f"0x{bus.address:02x}"}
     warning = i2c_node.service_warning(bus.path)
@@ -403,13 +484,16 @@ def unit_problem(
 
 def open_source(config: Config, emit: logs.Emitter) -> AudioSource:
     audio = config.audio
-    if audio.source == "wav":
-        return WavSource(
+    if audio.source in ("wav", "stalling"):
+        wav = WavSource(
             Path(audio.wav_path),
             loop=audio.loop,
             realtime=audio.realtime,
             chunk_samples=audio.capture.chunk_samples,
         )
+        if audio.source == "stalling":
+            return StallingSource(wav, audio.stall_after_s, audio.stall_for_s, emit)
+        return wav
     return PyAudioSource(audio.capture, emit=emit)
 
 
@@ -454,6 +538,9 @@ def _run(config_path: Path | None, socket_path: Path | None, emit: logs.Emitter)
         )
         fatal("handd", problem)
         return EXIT_CONFIG
+    emit.limiter = logs.RecordLimiter(
+        config.log.routine_interval_s, config.log.routine_burst, config.log.routine_total
+    )
     clock = AudioClock()
     path = socket_path or Path(config.control.socket_path)
     lock: BusLock | None = None
@@ -469,14 +556,22 @@ def _run(config_path: Path | None, socket_path: Path | None, emit: logs.Emitter)
         emit({"event": "crash", **error.context()})
         fatal("handd", str(error))
         return EXIT_ERROR
-    pipeline = Pipeline(config, source, bus, emit, Notifier.from_env(), path, clock=clock)
+    pipeline = Pipeline(config, source, bus, emit, Notifier.from_env(), path, clock=clock, live=True)
     try:
         exit_code = asyncio.run(pipeline.run())
     finally:
         lock.release()  # after the final relax: nobody else may write before it
     if pipeline.failure is not None:
         fatal("handd", pipeline.failure)
+    _report_log_errors(emit)
     return exit_code
+
+
+def _report_log_errors(emit: logs.Emitter) -> None:
+    """After the relax: say that the log lost records (stdout full or gone), once, on stderr."""
+    if emit.log_errors:
+        logs.quiet_broken_stdout()
+        fatal("handd", f"{emit.log_errors} log records could not be written ({emit.last_log_error})")
 
 
 def bus_lock_path(config: Config, socket_path: Path | None) -> Path:

@@ -1,7 +1,19 @@
 """The hand as the daemon and the control socket see it: gestures -> controller -> actuator, plus status.
 
 `Hand` owns no I/O of its own: voice commands and control requests arrive as calls on the event loop,
-`tick(now)` steps the controller on audio time and hands the codes to the actuator task.
+`tick(now)` steps the controller and hands the codes to the actuator task.
+
+Two clocks. ``clock`` is the pipeline's audio clock: the state machine and the records' ``audio_t`` use
+it. ``safety_clock`` (live operation: the monotonic clock) drives the controller (slew, thermal model,
+on-time limit), so that those guards advance whether or not audio arrives; the daemon ticks the hand on it.
+Without a ``safety_clock`` (replay) the controller runs on the time each call passes, audio time, exactly
+as before, so a replay makes the same decisions byte for byte.
+
+Audio stall (live): `audio_stalled` faults the hand (relaxed, state ``fault``) unless it is in fault for
+another reason already; `audio_resumed` clears a stall fault, and only a stall fault, to ``disarmed`` (or
+``stopped`` if a stop was latched during it), never to ``armed``: the hand stays relaxed and the wearer says
+"on" (or `handctl arm`) on purpose. A hand that re-armed and re-applied its pose on its own when a
+microphone came back would be a movement nobody asked for.
 """
 
 from __future__ import annotations
@@ -22,6 +34,7 @@ from handd.pubsub import Broadcast, Subscription
 Clock = Callable[[], float]
 
 HISTORY = 10
+STALL_FAULT = "audio stall"
 
 
 class Hand:
@@ -36,11 +49,18 @@ class Hand:
         emit: Callable[[Record], None],
         model_name: str = "",
         watch_queue: int = 256,
+        safety_clock: Clock | None = None,
     ) -> None:
         self.gestures = gestures
         self.controller = controller
         self.actuator = actuator
         self.clock = clock
+        self.safety_clock = safety_clock
+        self.stalled_since: float | None = None
+        """Safety-clock time the audio stall began (None: audio is flowing)."""
+        self.audio_status: Callable[[], dict[str, Any]] = dict
+        """The daemon's view of the audio: the capture device wanted, open and seen, and how long it has
+        been silent (`handctl status` shows it as ``audio``, with ``stalled``)."""
         self.emit = emit
         self.model_name = model_name
         self.started_wall = time.monotonic()
@@ -49,8 +69,8 @@ class Hand:
         self.history: collections.deque[dict[str, Any]] = collections.deque(maxlen=HISTORY)
         self.counters = {"utterances": 0, "commands": 0, "rejected": 0, "gestures": 0}
         self.overruns: Callable[[], int] = lambda: 0
-        self.audio_status: Callable[[], dict[str, Any]] | None = None
-        """The capture device wanted, open and seen (`handctl status` shows it as ``audio``)."""
+        self.log_counters: Callable[[], dict[str, int]] = dict
+        """Extra counters for `status` from the daemon's log (``log_errors``, ``records_suppressed``)."""
         self.watchers = Broadcast(watch_queue)
         """Every record the daemon emits reaches `handctl watch` through this (a listener of the emitter)."""
 
@@ -70,7 +90,7 @@ class Hand:
         if result.pose is None:
             return
         self.pose = tuple(float(p) for p in result.pose)
-        self.controller.set_target(self.pose, now)
+        self.controller.set_target(self.pose, self._safety_now(now))
         self.counters["gestures"] += 1
         self.emit(
             {
@@ -83,16 +103,56 @@ class Hand:
             }
         )
 
+    def _safety_now(self, now: float) -> float:
+        return now if self.safety_clock is None else self.safety_clock()
+
     def tick(self, now: float) -> None:
-        """Step the controller to audio time ``now`` and hand its codes to the actuator task."""
+        """Step the controller to ``now`` (the safety clock's time in live operation, audio time in replay)
+        and hand its codes to the actuator task."""
         self.actuator.submit(self.controller.step(now))
 
     def fault(self, why: str) -> None:
-        """The actuator gave up on the bus: relax, and hold in `fault` until cleared."""
+        """The bus failed (or the audio stalled): relax, and hold in `fault` until cleared."""
         now = self.clock()
         result = self.gestures.fault(now, why)
         self._apply(result, "fault", now)
         self.emit({"event": "fault", "why": why, "audio_t": round(now, 3)})
+
+    def audio_stalled(self, silent_s: float) -> None:
+        """No audio for ``silent_s`` (at least ``audio.stall_s``): relax and fault (module docstring).
+        Called on every safety tick while the stall lasts: a fault cleared by hand meanwhile comes back."""
+        if self.stalled_since is None:
+            self.stalled_since = self._safety_now(self.clock())
+            self.emit(
+                {
+                    "event": "audio_stall",
+                    "silent_s": round(silent_s, 3),
+                    "state": self.gestures.state,
+                    "audio_t": round(self.clock(), 3),
+                }
+            )
+        if self.gestures.state != "fault":
+            self.fault(f"{STALL_FAULT}: no audio for {silent_s:.1f} s")
+
+    def audio_resumed(self) -> None:
+        """Audio flows again: clear the stall fault (to disarmed, or stopped), never another fault."""
+        if self.stalled_since is None:
+            return
+        stalled_s = self._safety_now(self.clock()) - self.stalled_since
+        self.stalled_since = None
+        now = self.clock()
+        cleared = self.gestures.state == "fault" and self.gestures.fault_reason.startswith(STALL_FAULT)
+        if cleared:
+            self._apply(self.gestures.clear_fault(now), "audio_resumed", now)
+        self.emit(
+            {
+                "event": "audio_resumed",
+                "stalled_s": round(stalled_s, 3),
+                "fault_cleared": cleared,
+                "state": self.gestures.state,
+                "audio_t": round(now, 3),
+            }
+        )
 
     def relax(self, source: str) -> None:
         """Shutdown: the controller to zero at once (no slew), recorded as a gesture."""
@@ -110,6 +170,7 @@ class Hand:
         actuator = self.actuator.status()
         return {
             "state": self.gestures.state,
+            "fault_reason": self.gestures.fault_reason or None,
             "pose": list(self.pose),
             "last_command": self.last_command,
             "history": list(self.history),
@@ -119,12 +180,13 @@ class Hand:
                 "overruns": self.overruns(),
                 "i2c_errors": actuator.get("i2c_errors", 0),
                 "i2c_writes": actuator.get("writes", 0),
+                **self.log_counters(),
             },
             "actuator": actuator,
+            "audio": {**self.audio_status(), "stalled": self.stalled_since is not None},
             "audio_t": round(self.clock(), 3),
             "uptime_s": round(time.monotonic() - self.started_wall, 1),
             "model": self.model_name,
-            **({"audio": self.audio_status()} if self.audio_status else {}),
         }
 
     def request(self, op: str, args: dict[str, Any]) -> dict[str, Any]:

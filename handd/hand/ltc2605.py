@@ -16,7 +16,10 @@ wrong for this part, so only raw I2C writes of the three bytes are used.
 
 from __future__ import annotations
 
+import contextlib
 import errno as errno_codes
+import json
+import os
 import random
 import threading
 from collections.abc import Callable
@@ -146,6 +149,10 @@ class FakeLTC2605:
 
     Fault injection: `fail_next(n)` fails the next n writes; ``fail_probability`` fails writes at random
     (seeded); `kill()` makes the part stop answering until `revive()`. A failed write changes nothing.
+
+    ``record_path``: each ``dac`` record is also appended to this file as a JSON line, written at once
+    (O_APPEND, unbuffered), so that a test can see the board's outputs when the daemon's stdout is
+    unusable (``> /dev/full``, a closed pipe). A failed append is counted in ``record_errors``.
     """
 
     blocking = False  # in memory: the actuator calls it on the loop, which keeps replay deterministic
@@ -158,10 +165,20 @@ class FakeLTC2605:
         *,
         fail_probability: float = 0.0,
         seed: int = 0,
+        record_path: str | None = None,
     ) -> None:
         self.address = address
         self.clock = clock
-        self.emit: Emit = emit or (lambda record: None)
+        self._emit: Emit = emit or (lambda record: None)
+        self._record_fd: int | None = None
+        self.record_errors = 0
+        if record_path:
+            try:
+                self._record_fd = os.open(record_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_CLOEXEC)
+            except OSError as error:
+                raise I2CError(
+                    "open", address, error.errno, f"cannot open the simulated board's record {record_path}"
+                ) from error
         self.fail_probability = fail_probability
         self._random = random.Random(seed)
         self._fail_next = 0
@@ -208,6 +225,19 @@ class FakeLTC2605:
 
     def close(self) -> None:
         self._closed = True
+        if self._record_fd is not None:
+            fd, self._record_fd = self._record_fd, None
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+    def emit(self, record: dict[str, Any]) -> None:
+        """A ``dac`` record: to the record file first (it does not depend on the log), then the emitter."""
+        if self._record_fd is not None:
+            try:
+                os.write(self._record_fd, (json.dumps(record) + "\n").encode())
+            except OSError:
+                self.record_errors += 1
+        self._emit(record)
 
     def _nack(self, address: int, message: str, errno: int = EREMOTEIO) -> None:
         self.failed_writes += 1

@@ -11,6 +11,8 @@ Two sources behind one `AudioSource` protocol:
   exponential backoff; every attempt is reported through ``emit`` (``capture_retry``), never raised.
 - `WavSource`: a recording (any rate, resampled), optionally looped and paced in real time; the final
   partial chunk of a pass is yielded too.
+- `StallingSource`: fault injection, another source that stops delivering audio for a while (the daemon's
+  stall guard is tested with it).
 
 pyaudio is imported only when a `PyAudioSource` opens, so the rest of handd runs without it.
 """
@@ -322,6 +324,51 @@ class WavSource:
                     return
             if not self.loop:
                 return
+
+
+class StallingSource:
+    """Fault injection (``audio.source: stalling``): another source's audio that stops for a while.
+
+    It passes ``inner``'s chunks on until ``stall_after_s`` of audio have gone through, then yields nothing
+    for ``stall_for_s`` wall-clock seconds (0: until closed), as a USB microphone that is unplugged, or a
+    PyAudio stream being reopened, does; then it goes on with ``inner``. Records ``audio_stall_injected``
+    and ``audio_stall_over`` mark the stall (their ``ts`` is the wall time).
+    """
+
+    def __init__(
+        self, inner: AudioSource, stall_after_s: float, stall_for_s: float, emit: Emit | None = None
+    ) -> None:
+        self.inner = inner
+        self.stall_after_s = stall_after_s
+        self.stall_for_s = stall_for_s
+        self.emit = emit or _no_emit
+        self._closed = asyncio.Event()
+
+    @property
+    def dropped(self) -> int:
+        return self.inner.dropped
+
+    def close(self) -> None:
+        self._closed.set()
+        self.inner.close()
+
+    async def frames(self) -> AsyncIterator[Int16Array]:
+        yielded = 0
+        stalled = False
+        async for chunk in self.inner.frames():
+            yield chunk
+            yielded += chunk.shape[0]
+            if stalled or yielded < self.stall_after_s * SAMPLE_RATE:
+                continue
+            stalled = True
+            audio_t = round(yielded / SAMPLE_RATE, 3)
+            self.emit({"event": "audio_stall_injected", "for_s": self.stall_for_s, "audio_t": audio_t})
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(self.stall_for_s or None):
+                    await self._closed.wait()
+            if self._closed.is_set():
+                return
+            self.emit({"event": "audio_stall_over", "audio_t": audio_t})
 
 
 # ----------------------------------------------------------------------------------------------------------
