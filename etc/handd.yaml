@@ -6,8 +6,15 @@
 # After an edit: `sudo systemctl restart handd`, then `handctl status`.
 
 audio:
-  # microphone (PyAudio, a USB microphone) or wav (a recording, for tests and demos)
+  # microphone (PyAudio, a USB microphone) or wav (a recording, for tests and demos); stalling is fault
+  # injection for tests (the recording, stopping for stall_for_s after stall_after_s of audio)
   source: microphone
+  # No audio for this many wall-clock seconds (a USB microphone unplugged, PyAudio reopening it) relaxes
+  # the hand and puts it in `fault` (handctl status: fault_reason "audio stall") until audio returns. Then
+  # the fault clears itself to `disarmed` (or `stopped` if `handctl stop` came meanwhile), never to armed:
+  # the hand stays relaxed until the wearer says "on" (or `handctl arm`). The thermal guard, on-time limit
+  # and slew run on the wall clock whatever the audio does. 0.2-30 s, and at least two chunks.
+  stall_s: 2.0
   capture:
     # input device: default, a device index, or part of its name as `arecord -L` / PyAudio lists it
     # (for example "USB"); an exact name wins over a partial one

@@ -125,9 +125,11 @@ def test_a_corrupt_model_is_refused_after_the_hand_is_relaxed(tmp_path: Path) ->
     sidecar = json.loads(MODEL.with_suffix(".json").read_text())
     (tmp_path / "kws.json").write_text(json.dumps(sidecar))
     config = write_config(tmp_path, model={"path": str(model)})
+    sock = tmp_path / "c.sock"  # its own socket and bus lock, not /run/handd's
     result = subprocess.run(
-        [*HANDD, "run", "--config", str(config)], capture_output=True, text=True, timeout=60
-    )
+        [*HANDD, "run", "--config", str(config), "--socket", str(sock)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
     assert result.returncode == 2
     recs = records(result.stdout)
     errors = [r for r in recs if r["event"] == "model_error"]
