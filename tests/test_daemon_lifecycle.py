@@ -3,17 +3,24 @@ DAC board (a bus lock taken before the first DAC write; a second daemon writes n
 
 from __future__ import annotations
 
+import asyncio
 import os
 import subprocess
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 from daemon_helpers import HANDD, MODEL, env, records
 from live_helpers import Daemon, dac_codes, error_lines, live_config, remove, short_dir
 
+from handd.config import load_config
+from handd.daemon import AudioClock, Pipeline
 from handd.errors import BusLockError
 from handd.hand.buslock import BusLock, lock_path
+from handd.hand.ltc2605 import FakeLTC2605
+from handd.logs import Emitter
+from handd.ops.notify import Notifier
 
 pytestmark = pytest.mark.slow  # each test starts one to three daemons (a model load each)
 
@@ -166,3 +173,34 @@ def test_relax_leaves_a_board_another_daemon_drives_alone(folder: Path) -> None:
     )
     assert alone.returncode == 0, alone.stderr
     assert records(alone.stdout)[-1]["event"] == "relaxed"
+
+
+class _BrokenSource:
+    """An audio source with a bug: it raises after a few chunks."""
+
+    dropped = 0
+
+    async def frames(self) -> AsyncIterator[np.ndarray]:
+        for _ in range(3):
+            yield np.zeros(1600, dtype=np.int16)
+            await asyncio.sleep(0)
+        raise RuntimeError("the capture thread fell over")
+
+    def close(self) -> None:
+        pass
+
+
+def test_an_unhandled_error_is_one_line_and_the_stopped_record_has_exit_code_1(folder: Path) -> None:
+    config = load_config(live_config(folder))
+    seen: list[dict[str, object]] = []
+    emit = Emitter(log=False)
+    emit.add_listener(seen.append)
+    clock = AudioClock()
+    bus = FakeLTC2605(clock=clock.now, emit=emit)
+    pipeline = Pipeline(config, _BrokenSource(), bus, emit, Notifier.disabled(), None, clock=clock, live=True)
+    assert asyncio.run(pipeline.run()) == 1
+    assert pipeline.failure == "internal error: RuntimeError: the capture thread fell over"
+    crash = next(r for r in seen if r["event"] == "crash")
+    assert crash["error"] == "RuntimeError" and crash["traceback"]
+    assert seen[-1]["event"] == "stopped" and seen[-1]["exit_code"] == 1
+    assert bus.outputs == [0] * 8
