@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import socket
+import threading
 import time
 from collections.abc import Iterator
 from datetime import datetime
@@ -112,25 +114,55 @@ def test_a_full_stdout_never_stops_the_relax(folder: Path) -> None:
     assert len(lines) == 1 and "log records could not be written" in lines[0], stderr
 
 
+class _PipeReader:
+    """Reads the daemon's stdout pipe until told to go away, then closes the read end (in its own thread:
+    no fd is closed under a blocked read). A pipe may be as small as one page when the user's pipe quota
+    is used up, so it must be drained until then."""
+
+    def __init__(self, read_end: int) -> None:
+        self.read_end = read_end
+        self.data = b""
+        self.leave = threading.Event()
+        self.gone = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self.leave.is_set():
+                ready, _, _ = select.select([self.read_end], [], [], 0.05)
+                if ready:
+                    chunk = os.read(self.read_end, 1 << 16)
+                    if not chunk:
+                        break
+                    self.data += chunk
+        finally:
+            os.close(self.read_end)
+            self.gone.set()
+
+    def close(self) -> None:
+        self.leave.set()
+        assert self.gone.wait(10)
+
+
 def test_a_log_pipe_closed_mid_run_never_stops_the_relax(folder: Path) -> None:
     record = folder / "board.jsonl"
     read_end, write_end = os.pipe()
     daemon = Daemon(live_config(folder, hardware=_hardware(folder)), folder / "c.sock", stdout=write_end)
     os.close(write_end)
+    reader = _PipeReader(read_end)
     try:
         daemon.wait_ready()
         assert handctl(daemon.sock, "override", "zero").returncode == 0
         assert wait_until(lambda: _driven(record)), _board(record)
-        assert b'"event": "ready"' in os.read(read_end, 1 << 16)  # the log worked until now
-        os.close(read_end)  # the reader goes away mid-run
-        read_end = -1
+        reader.close()  # the reader goes away mid-run
+        assert b'"event": "ready"' in reader.data  # the log worked until then
         assert handctl(daemon.sock, "override", "two").returncode == 0  # records now hit a broken pipe
         assert wait_until(lambda: status(daemon.sock)["counters"]["log_errors"] > 0)
         assert _board(record)["B"] == 0 and _board(record)["A"] > 0  # the hand still follows requests
     finally:
         code = daemon.stop()
-        if read_end >= 0:
-            os.close(read_end)
+        reader.close()
     final = _board(record)
     assert len(final) == 8 and set(final.values()) == {0}, final
     assert code == 0, daemon.err.text()
