@@ -5,9 +5,9 @@ then tell systemd READY=1. Shutdown order (SIGTERM, SIGINT, end of a replay, any
 actuator loop): stop capture, relax every channel (deadline), close the bus, close the socket, exit.
 Pipeline time is audio time (`AudioClock`), so `handd replay` makes the same decisions as live operation.
 
-Safety time: in live operation (`handd run`, ``Pipeline.live``) the hand's guards (slew, thermal model,
-on-time limit, the actuator's rate limit) run on the monotonic clock: a `_guard` task ticks the hand every
-`SAFETY_TICK_S` whatever the audio does, and faults it (relaxed) when no audio has come for
+Safety time: in live operation (`handd run`; ``Pipeline.live``, the default) the hand's guards (slew,
+thermal model, on-time limit, the actuator's rate limit) run on the monotonic clock: a `_guard` task ticks
+the hand every `SAFETY_TICK_S` whatever the audio does, and faults it (relaxed) when no audio has come for
 ``audio.stall_s``, until audio returns (`Hand.audio_stalled`). The systemd watchdog is only fed while that
 task ticks. Replay keeps everything on audio time, ticked once per chunk, so its decisions stay the same.
 """
@@ -86,8 +86,9 @@ class Pipeline:
     clock: AudioClock = dataclasses.field(default_factory=AudioClock)
     failure: str | None = None
     """Why the run failed, in one line (for stderr), or None."""
-    live: bool = False
-    """Live operation: the safety guards on the monotonic clock, the audio stall guard (module docstring)."""
+    live: bool = True
+    """Live operation: the safety guards on the monotonic clock, the audio stall guard (module docstring).
+    Safe by default; a replay (`main_replay`, `handd eval stream`) sets False to stay on audio time."""
 
     async def run(self) -> int:
         config, emit, clock = self.config, self.emit, self.clock
@@ -556,7 +557,7 @@ def _run(config_path: Path | None, socket_path: Path | None, emit: logs.Emitter)
         emit({"event": "crash", **error.context()})
         fatal("handd", str(error))
         return EXIT_ERROR
-    pipeline = Pipeline(config, source, bus, emit, Notifier.from_env(), path, clock=clock, live=True)
+    pipeline = Pipeline(config, source, bus, emit, Notifier.from_env(), path, clock=clock)
     try:
         exit_code = asyncio.run(pipeline.run())
     finally:
@@ -610,7 +611,7 @@ def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> 
         return EXIT_CONFIG
     bus = open_bus(config, clock.now, emit)
     pipeline = Pipeline(
-        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock
+        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock, live=False
     )
     exit_code = asyncio.run(pipeline.run())
     if pipeline.failure is not None:

@@ -260,7 +260,7 @@ def test_a_dead_i2c_bus_faults_the_hand_without_a_crash(tmp_path: Path) -> None:
     bus = FakeLTC2605(clock=clock.now, emit=emit)
     source = _KillingSource(bus, clock)
     pipeline = Pipeline(
-        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock
+        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock, live=False
     )
     assert asyncio.run(pipeline.run()) == 0
     events = [r["event"] for r in seen]
@@ -282,7 +282,7 @@ def test_a_board_that_does_not_answer_at_start_holds_the_hand_in_fault(tmp_path:
     bus.kill()
     source = _KillingSource(bus, clock)  # revives the bus at 20 s
     pipeline = Pipeline(
-        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock
+        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock, live=False
     )
     assert asyncio.run(pipeline.run()) == 0
     events = [r["event"] for r in seen]

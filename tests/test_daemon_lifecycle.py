@@ -197,7 +197,7 @@ def test_an_unhandled_error_is_one_line_and_the_stopped_record_has_exit_code_1(f
     emit.add_listener(seen.append)
     clock = AudioClock()
     bus = FakeLTC2605(clock=clock.now, emit=emit)
-    pipeline = Pipeline(config, _BrokenSource(), bus, emit, Notifier.disabled(), None, clock=clock, live=True)
+    pipeline = Pipeline(config, _BrokenSource(), bus, emit, Notifier.disabled(), None, clock=clock)
     assert asyncio.run(pipeline.run()) == 1
     assert pipeline.failure == "internal error: RuntimeError: the capture thread fell over"
     crash = next(r for r in seen if r["event"] == "crash")

@@ -394,7 +394,7 @@ async def _replay(config: Config, wav: Path) -> tuple[list[Record], float]:
     source = WavSource(wav, loop=False, realtime=False, chunk_samples=config.audio.capture.chunk_samples)
     bus = FakeLTC2605(address=config.actuator.address, clock=clock.now, emit=emit)
     pipeline = Pipeline(
-        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock
+        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock, live=False
     )
     started = time.perf_counter()
     await pipeline.run()
