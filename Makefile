@@ -63,8 +63,11 @@ report: $(BENCH_STAMP)
 # Retrains the shipped models from ../shared/data/speech (or DATA=...) and writes models/*.tflite + .json.
 DATA ?= ../shared/data/speech
 model: $(STAMP)
-	$(BIN)/handd train $(DATA) --arch paper --out models/paper.tflite
-	$(BIN)/handd train $(DATA) --arch kws --out models/kws.tflite
+	@start=$$(date +%s); \
+	$(BIN)/handd train $(DATA) --arch whisper --out models/whisper.tflite && \
+	$(BIN)/handd train $(DATA) --arch paper --out models/paper.tflite && \
+	$(BIN)/handd train $(DATA) --arch kws --out models/kws.tflite && \
+	echo "make model: all three models rebuilt in $$(( ($$(date +%s) - start) / 60 )) min"
 
 install:
 	bash scripts/install.sh install

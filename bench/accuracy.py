@@ -33,7 +33,7 @@ def run(
     from handd.listen.decision import Decider
 
     found, notes = variants(models, export_floats=export_floats)
-    windows = [wavfile.one_second(wavfile.read(clip.path)) for clip in clips]
+    recordings = [wavfile.read(clip.path) for clip in clips]
     truth = [clip.label for clip in clips]
     speakers, sources = [clip.speaker for clip in clips], [clip.source for clip in clips]
     config = Config()
@@ -43,8 +43,8 @@ def run(
         classifier = Classifier.load(variant.path, threads=1, xnnpack=config.model.xnnpack)
         decider = Decider(config.decision)
         top, decided, confidence = [], [], []
-        for i, window in enumerate(windows):
-            prediction = classifier.classify(window)
+        for i, samples in enumerate(recordings):
+            prediction = classifier.classify(wavfile.one_second(samples, classifier.window_samples))
             accepted = decider.step(prediction.scores, 100.0 * (i + 1))  # 100 s apart: no refractory time
             top.append(prediction.label)
             decided.append(accepted.word if accepted else "unknown")

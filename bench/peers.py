@@ -107,7 +107,7 @@ class HanddRecognizer:
     def recognize(self, samples: Samples) -> Output:
         from handd.listen import wavfile
 
-        prediction = self.classifier.classify(wavfile.one_second(samples))
+        prediction = self.classifier.classify(wavfile.one_second(samples, self.classifier.window_samples))
         self._now += 100.0  # one clip per 100 s of audio time: the refractory time never applies
         accepted = self.decider.step(prediction.scores, self._now)
         decided = accepted.word if accepted else "unknown"

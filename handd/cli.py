@@ -148,7 +148,12 @@ def _parser() -> argparse.ArgumentParser:
 
     train = sub.add_parser("train", help="train a model on a Speech Commands-style folder (train extra)")
     train.add_argument("data", type=Path)
-    train.add_argument("--arch", choices=("kws", "paper"), default="kws")
+    train.add_argument(
+        "--arch",
+        choices=("kws", "paper", "whisper"),
+        default="kws",
+        help="whisper: a head on the pretrained Whisper tiny.en encoder (1.5 s windows)",
+    )
     train.add_argument("--out", type=Path, default=Path("models/kws.tflite"))
     train.add_argument("--epochs", type=int, default=None)
     train.add_argument("--seed", type=int, default=0)
@@ -158,6 +163,12 @@ def _parser() -> argparse.ArgumentParser:
         "--report", type=Path, default=None, help="folder for the report (default beside --out)"
     )
     train.add_argument("--max-minutes", type=float, default=30.0)
+    train.add_argument(
+        "--quantization",
+        choices=("float32", "float16", "dynamic_int8"),
+        default=None,
+        help="whisper only: how the encoder's weights are stored (default float32)",
+    )
     train.set_defaults(func=_train)
     return parser
 
@@ -235,7 +246,7 @@ def _classify(args: argparse.Namespace) -> int:
     failures = 0
     for path in args.wavs:
         try:
-            samples = wavfile.one_second(wavfile.read(path))
+            samples = wavfile.one_second(wavfile.read(path), model.window_samples)
         except AudioError as error:
             print(f"handd classify: {error}", file=sys.stderr)
             failures += 1

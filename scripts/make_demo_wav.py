@@ -22,7 +22,7 @@ SCRIPT = ("three", "on", "three", "five", "dog", "two", "zero", "off", "four", "
 
 
 def _recognized(model: Classifier, clip: data.Clip, label: str) -> bool:
-    prediction = model.classify(wavfile.one_second(wavfile.read(clip.path)))
+    prediction = model.classify(wavfile.one_second(wavfile.read(clip.path), model.window_samples))
     return prediction.label == label and prediction.confidence >= 0.85
 
 

@@ -25,7 +25,12 @@ HANDD = Path(sys.executable).parent / "handd"
 GOOD = sorted(p for p in FIXTURES.glob("*.wav") if p.name.split("_")[0] in LABELS)
 BAD = [FIXTURES / "not_a_wav.wav", FIXTURES / "empty.wav", FIXTURES / "truncated.wav"]
 
-pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="models/kws.tflite not trained yet")
+KWS = DEFAULT_MODEL.parent / "kws.tflite"
+"""The int8 DS-CNN: the sidecar-refusal cases below edit its int8 quantization entries."""
+
+pytestmark = pytest.mark.skipif(
+    not (DEFAULT_MODEL.is_file() and KWS.is_file()), reason="the shipped models are not trained yet"
+)
 
 
 def _classify(*paths: Path, model: Path | None = None) -> subprocess.CompletedProcess[str]:
@@ -109,8 +114,8 @@ def test_classify_imports_neither_pyaudio_nor_tensorflow() -> None:
 @pytest.fixture
 def model_copy(tmp_path: Path) -> Path:
     target = tmp_path / "kws.tflite"
-    shutil.copy(DEFAULT_MODEL, target)
-    shutil.copy(sidecar_path(DEFAULT_MODEL), sidecar_path(target))
+    shutil.copy(KWS, target)
+    shutil.copy(sidecar_path(KWS), sidecar_path(target))
     return target
 
 

@@ -171,7 +171,8 @@ def test_speaker_balanced_refuses_mismatched_inputs() -> None:
         evaluate.speaker_balanced(np.array([], np.int64), np.array([], np.int64), [])
 
 
-needs_model = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="models/kws.tflite not trained yet")
+KWS = DEFAULT_MODEL.parent / "kws.tflite"
+needs_model = pytest.mark.skipif(not KWS.is_file(), reason="models/kws.tflite not trained yet")
 
 
 @needs_model
@@ -184,7 +185,7 @@ def test_eval_clips_on_a_labelled_folder(tmp_path: Path, capsys: pytest.CaptureF
         (folder / label).mkdir(parents=True, exist_ok=True)
         shutil.copy(wav, folder / label / wav.name)
     out = tmp_path / "report"
-    assert evaluate.main_clips(folder, [DEFAULT_MODEL], "all", out) == 0
+    assert evaluate.main_clips(folder, [KWS], "all", out) == 0
     text = capsys.readouterr().out
     assert "kws.tflite (int8)" in text and "balanced acc" in text
     assert (out / "summary.md").is_file()
@@ -202,12 +203,12 @@ def test_eval_clips_noisy_adds_rows_over_the_background(
             (folder / label).mkdir(parents=True, exist_ok=True)
             shutil.copy(wav, folder / label / wav.name)
     # Without background recordings there is nothing to mix: a clear refusal, not clean rows called noisy.
-    assert evaluate.main_clips(folder, [DEFAULT_MODEL], "all", tmp_path / "a", noisy=True) == 2
+    assert evaluate.main_clips(folder, [KWS], "all", tmp_path / "a", noisy=True) == 2
     assert "_background_noise_" in capsys.readouterr().err
     (folder / "_background_noise_").mkdir()
     rng = np.random.default_rng(0)
     wavfile.write(folder / "_background_noise_" / "hiss.wav", rng.standard_normal(5 * 16000) * 2000)
-    assert evaluate.main_clips(folder, [DEFAULT_MODEL], "all", tmp_path / "b", noisy=True) == 0
+    assert evaluate.main_clips(folder, [KWS], "all", tmp_path / "b", noisy=True) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if "| kws.tflite (int8) |" in line]
     clean = next(r for r in rows if r.startswith("| all | kws.tflite (int8) | "))
     noisy = next(r for r in rows if r.startswith("| all noisy | kws.tflite (int8) | "))
@@ -218,5 +219,5 @@ def test_eval_clips_noisy_adds_rows_over_the_background(
 def test_eval_clips_refuses_a_folder_without_clips(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    assert evaluate.main_clips(tmp_path, [DEFAULT_MODEL], "all", tmp_path / "out") == 2
+    assert evaluate.main_clips(tmp_path, [KWS], "all", tmp_path / "out") == 2
     assert str(tmp_path) in capsys.readouterr().err

@@ -219,3 +219,164 @@ class Augmenter:
             noise = self.noise[int(rng.integers(0, len(self.noise)))]
             x = add_noise(x, noise, float(rng.uniform(s.snr_min_db, s.snr_max_db)), rng)
         return gain(x, float(rng.uniform(s.gain_min_db, s.gain_max_db)))
+
+
+# ------------------------------------------------------------------------------- the encoder model's rooms
+
+
+def simulated_room_impulses(count: int, seed: int, rate: int = SAMPLE_RATE) -> list[Samples]:
+    """``count`` room impulse responses from pyroomacoustics' image-source model: shoebox rooms 2.5-10 m
+    wide, 2.4-4 m high, RT60 0.15-0.8 s, talker 0.3-3 m from the microphone, both anywhere inside; each
+    normalized so its direct path has unit gain."""
+    import pyroomacoustics as pra
+
+    rng = np.random.default_rng([seed, 7])
+    out: list[Samples] = []
+    while len(out) < count:
+        room = np.array([rng.uniform(2.5, 10.0), rng.uniform(2.5, 8.0), rng.uniform(2.4, 4.0)])
+        rt60 = float(rng.uniform(0.15, 0.8))
+        try:
+            absorption, max_order = pra.inverse_sabine(rt60, room)
+        except ValueError:  # RT60 too long for so small a room
+            continue
+        shoebox = pra.ShoeBox(
+            room, fs=rate, materials=pra.Material(absorption), max_order=min(int(max_order), 14)
+        )
+        mic = rng.uniform([0.3, 0.3, 0.8], room - 0.3)
+        direction = rng.standard_normal(3)
+        source = mic + direction / np.linalg.norm(direction) * rng.uniform(0.3, 3.0)
+        if np.any(source < 0.2) or np.any(source > room - 0.2):
+            continue
+        shoebox.add_source(source)
+        shoebox.add_microphone(mic)
+        shoebox.compute_rir()
+        rir = np.asarray(shoebox.rir[0][0], dtype=np.float64)
+        peak = int(np.argmax(np.abs(rir)))
+        rir = rir[max(0, peak - 16) :]
+        out.append(rir / max(1e-9, float(np.abs(rir).max())))
+    return out
+
+
+def babble(speech: list[Samples], n_talkers: int, length: int, rng: np.random.Generator) -> Samples:
+    """``n_talkers`` recordings of other speech at random offsets and levels, summed: a room of people."""
+    out = np.zeros(length)
+    for _ in range(n_talkers):
+        clip = speech[int(rng.integers(len(speech)))]
+        if clip.size == 0:
+            continue
+        clip = np.tile(clip, int(np.ceil(length / clip.size)) + 1)
+        start = int(rng.integers(0, clip.size - length + 1))
+        piece = clip[start : start + length]
+        power = _active_power(piece)
+        if power > 0:
+            out += piece / np.sqrt(power) * 10 ** (float(rng.uniform(-6, 0)) / 20)
+    return out
+
+
+@dataclass(frozen=True)
+class RoomAugmentSettings:
+    """The encoder model's augmentation: speakers (speed, pitch), rooms (simulated impulse responses),
+    backgrounds (recordings and babble), microphones (band-limiting, level) on windows of any length."""
+
+    window_samples: int = setting(SAMPLE_RATE * 3 // 2, "samples per window (the model's)", min=1)
+    shift_max_s: float = setting(0.3, "largest shift of the word from the window's centre, s", min=0)
+    speed_probability: float = setting(0.4, "share of clips sped up or slowed down", min=0, max=1)
+    speed_max_change: float = setting(0.12, "largest relative speed change", min=0, max=0.5)
+    pitch_probability: float = setting(0.3, "share of clips pitch-shifted", min=0, max=1)
+    pitch_max_semitones: float = setting(3.0, "largest pitch shift either way, semitones", min=0)
+    room_probability: float = setting(0.5, "share of clips played in a simulated room", min=0, max=1)
+    rooms: int = setting(200, "simulated rooms drawn once per run", min=1)
+    band_limit_probability: float = setting(
+        0.2, "share of clips passed through an 8 kHz converter", min=0, max=1
+    )
+    noise_probability: float = setting(0.85, "share of clips over a background", min=0, max=1)
+    babble_share: float = setting(0.3, "share of those backgrounds that are babble", min=0, max=1)
+    snr_min_db: float = setting(0.0, "lowest speech-to-background ratio, dB")
+    snr_max_db: float = setting(30.0, "highest speech-to-background ratio, dB")
+    gain_min_db: float = setting(-18.0, "quietest gain, dB")
+    gain_max_db: float = setting(6.0, "loudest gain, dB")
+
+
+class RoomAugmenter:
+    """A random chain of `RoomAugmentSettings`' transforms; ``noise`` are background recordings,
+    ``talkers`` other speech for babble, ``impulses`` simulated rooms."""
+
+    def __init__(
+        self,
+        settings: RoomAugmentSettings,
+        noise: list[Samples],
+        talkers: list[Samples],
+        impulses: list[Samples],
+    ) -> None:
+        self.settings = settings
+        self.noise = [n for n in noise if n.size > 0]
+        self.talkers = [t for t in talkers if t.size > 0]
+        self.impulses = impulses
+
+    def background(self, length: int, rng: np.random.Generator) -> Samples:
+        """A stretch of background: a recording, or babble (when there are talkers)."""
+        s = self.settings
+        if self.talkers and (not self.noise or rng.random() < s.babble_share):
+            return babble(self.talkers, int(rng.integers(3, 7)), length, rng)
+        recording = self.noise[int(rng.integers(len(self.noise)))]
+        if recording.size < length:
+            recording = np.tile(recording, int(np.ceil(length / recording.size)))
+        start = int(rng.integers(0, recording.size - length + 1))
+        return recording[start : start + length]
+
+    def __call__(self, x: Samples, rng: np.random.Generator) -> Samples:
+        """One augmented window from a whole clip (its loudest window, moved by up to ``shift_max_s``)."""
+        from scipy.signal import fftconvolve
+
+        s = self.settings
+        if rng.random() < s.speed_probability:
+            x = speed(x, 1.0 + float(rng.uniform(-s.speed_max_change, s.speed_max_change)))
+        if rng.random() < s.pitch_probability:
+            x = pitch_shift(x, float(rng.uniform(-s.pitch_max_semitones, s.pitch_max_semitones)))
+        if self.impulses and rng.random() < s.room_probability:
+            wet = fftconvolve(x, self.impulses[int(rng.integers(len(self.impulses)))])[: x.size]
+            x = wet * np.sqrt(_active_power(x) / max(1e-9, _active_power(wet)))
+        if rng.random() < s.band_limit_probability:
+            x = band_limit(x)
+        x = one_second(x, s.window_samples)
+        max_shift = int(s.shift_max_s * SAMPLE_RATE)
+        if max_shift:
+            x = time_shift(x, int(rng.integers(-max_shift, max_shift + 1)))
+        if (self.noise or self.talkers) and rng.random() < s.noise_probability:
+            x = add_noise(
+                x, self.background(x.size, rng), float(rng.uniform(s.snr_min_db, s.snr_max_db)), rng
+            )
+        return gain(x, float(rng.uniform(s.gain_min_db, s.gain_max_db)))
+
+    def noise_only(self, rng: np.random.Generator) -> Samples:
+        """A window of background alone (a hard negative: ``unknown``), at a random level."""
+        length = self.settings.window_samples
+        x = self.background(length, rng) if (self.noise or self.talkers) else rng.standard_normal(length)
+        level = np.sqrt(max(1e-9, _active_power(x)))
+        return gain(x / level * 10 ** (float(rng.uniform(-60, -20)) / 20) * 32768.0, 0.0)
+
+    def half_word(self, x: Samples, rng: np.random.Generator) -> Samples:
+        """A window that holds only the start or the end of the word (a hard negative: ``unknown``): the
+        trigger's window cut at the word's edge. The cut keeps 20-45 % of the word's energy."""
+        length = self.settings.window_samples
+        energy = np.cumsum(x * x)
+        total = float(energy[-1]) if energy.size else 0.0
+        if total <= 0:
+            return self.noise_only(rng)
+        keep = float(rng.uniform(0.2, 0.45))
+        if rng.random() < 0.5:  # the word's start, at the window's end
+            cut = int(np.searchsorted(energy, keep * total))
+            piece = x[:cut]
+            window = np.zeros(length)
+            window[length - min(length, piece.size) :] = piece[-length:]
+        else:  # the word's end, at the window's start
+            cut = int(np.searchsorted(energy, (1 - keep) * total))
+            piece = x[cut:]
+            window = np.zeros(length)
+            window[: min(length, piece.size)] = piece[:length]
+        if (self.noise or self.talkers) and rng.random() < self.settings.noise_probability:
+            s = self.settings
+            window = add_noise(
+                window, self.background(length, rng), float(rng.uniform(s.snr_min_db, s.snr_max_db)), rng
+            )
+        return gain(window, float(rng.uniform(self.settings.gain_min_db, self.settings.gain_max_db)))

@@ -62,6 +62,33 @@ def scores_of(y: Labels, predicted: Labels) -> dict[str, Any]:
     }
 
 
+def speaker_balanced(y: Labels, predicted: Labels, speakers: Sequence[str]) -> dict[str, Any]:
+    """`scores_of` with every speaker weighted equally within a class: a class's recall is the mean of its
+    speakers' recalls, unknown accepted the mean of the speakers' shares (so one speaker with many clips
+    cannot carry a class). Balanced accuracy is the mean over the classes present."""
+    who = np.asarray(speakers)
+    recall: dict[str, float] = {}
+    for index, label in enumerate(LABELS):
+        members = y == index
+        if members.any():
+            recall[label] = float(
+                np.mean([np.mean(predicted[members & (who == s)] == index) for s in np.unique(who[members])])
+            )
+    unknown = y == UNKNOWN
+    accepted = (
+        float(np.mean([np.mean(predicted[unknown & (who == s)] != UNKNOWN) for s in np.unique(who[unknown])]))
+        if unknown.any()
+        else 0.0
+    )
+    return {
+        "clips": len(y),
+        "speakers": len(set(speakers)),
+        "balanced_accuracy": float(np.mean(list(recall.values()))) if recall else 0.0,
+        "per_class_recall": recall,
+        "unknown_accepted": accepted,
+    }
+
+
 def metrics(y: Labels, probs: Probabilities, thresholds: Sequence[float] = THRESHOLDS) -> dict[str, Any]:
     """`scores_of` at the plain decision rule, and again at each threshold."""
     result = scores_of(y, decide(probs))
@@ -594,23 +621,28 @@ def main_clips(
             f"handd eval clips: --noisy needs non-empty {folder}/{data.NOISE_FOLDER}/*.wav", file=sys.stderr
         )
         return 2
-    windows, noisy_windows, kept, failures = [], [], [], 0
+    recordings, kept, places, failures = [], [], [], 0
     for index, clip in enumerate(clips):
         try:
-            window = wavfile.one_second(wavfile.read(clip.path))
+            recordings.append(wavfile.read(clip.path))
+            places.append(index)  # the clip's place in the split seeds its noisy window
         except AudioError as error:
             print(f"handd eval clips: skipped {error}", file=sys.stderr)
             failures += 1
             continue
-        windows.append(window)
-        if noisy:
-            noisy_windows.append(noisy_window(window, noise, EVAL_SEED, index))
         kept.append(clip)
     y = np.array([LABELS.index(clip.label) for clip in kept], np.int64)
     report = Report(title=f"{folder} ({split} split)")
-    sets = [(split, windows)] + ([(f"{split} noisy", noisy_windows)] if noisy else [])
-    for name, chosen in sets:
-        for model in loaded:
+    for model in loaded:
+        # Each model gets the window length its sidecar asks for (1 s, or 1.5 s for the Whisper encoder).
+        windows = [wavfile.one_second(samples, model.window_samples) for samples in recordings]
+        sets = [(split, windows)]
+        if noisy:
+            noisy_windows = [
+                noisy_window(w, noise, EVAL_SEED, i) for w, i in zip(windows, places, strict=True)
+            ]
+            sets.append((f"{split} noisy", noisy_windows))
+        for name, chosen in sets:
             x = np.stack([features.compute(w, model.params) for w in chosen])
             probs = int8_scores(model, x)
             variant = f"{model.model_path.name} ({model.input_quant.dtype})"

@@ -98,6 +98,10 @@ class RunResult:
 
 def main(args: argparse.Namespace) -> int:
     """`handd train` (arguments as cli.py defines them)."""
+    if args.arch == "whisper":
+        from handd.learn import train_whisper
+
+        return train_whisper.main(args)
     settings = TrainSettings(
         arch=args.arch,
         seed=args.seed,

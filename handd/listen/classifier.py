@@ -1,8 +1,13 @@
-"""The classifier: an int8 TFLite model and its sidecar, checked against each other and this code.
+"""The classifier: a TFLite model and its sidecar, checked against each other and this code.
 
 The sidecar (``models/kws.json`` beside ``models/kws.tflite``) is the model's description: labels, feature
-parameters, quantization, parameter count, training data, metrics and the sha256 of the .tflite. `load`
-refuses a model whose sidecar disagrees with it or with the feature code.
+parameters (which feature, and the window length the trigger must cut: `Classifier.window_samples`),
+quantization, parameter count, training data, metrics and the sha256 of the .tflite. `load` refuses a model
+whose sidecar disagrees with it or with the feature code.
+
+A model has one output, the class probabilities, or two: a model whose sidecar has an ``embedding`` entry
+(the Whisper encoder model) also gives the pooled encoder features of the window as its second output,
+always available (`Classifier.embed`, `Prediction.embedding`) at no extra cost.
 
 With ``embedding=True`` each `Prediction` also carries the model's embedding of the window (what
 enrollment adapts on): a model's second output where it has one, else the input of the dense layer that
@@ -29,7 +34,9 @@ from handd.listen.features import FeatureParams
 
 LABELS: tuple[str, ...] = ("zero", "one", "two", "three", "four", "five", "on", "off", "unknown")
 SIDECAR_FORMAT = "handd-model/1"
-DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "kws.tflite"
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "whisper.tflite"
+"""The Whisper tiny.en encoder with its head; ``models/kws.tflite`` (DS-CNN, int8) is the low-power option
+and ``models/paper.tflite`` the paper's reproduction (docs/MODEL.md)."""
 
 
 def sidecar_path(model_path: str | Path) -> Path:
@@ -107,6 +114,8 @@ class Classifier:
     embedding_tensor: int | None = None
     """Index of the embedding tensor (None: `Prediction.embedding` stays None)."""
     embedding_quant: Quantization | None = None
+    scores_tensor: int = -1
+    """Index of the output with one value per label (set by `_check_tensors`)."""
 
     @property
     def sha256(self) -> str:
@@ -156,7 +165,7 @@ class Classifier:
         )
         model = cls(path, sidecar, params, labels, input_quant, output_quant, interpreter)
         model._check_tensors(str(side))
-        if embedding:
+        if embedding or len(interpreter.get_output_details()) > 1:
             model._find_embedding(probe)
         return model
 
@@ -165,8 +174,8 @@ class Classifier:
         outputs = self.interpreter.get_output_details()
         index: int | None = None
         if len(outputs) > 1:
-            index = int(outputs[1]["index"])
-        else:
+            index = next(int(d["index"]) for d in outputs if int(d["index"]) != self.scores_tensor)
+        elif probe is not None:
             ops = probe._get_ops_details()
             producer = {int(t): op for op in ops for t in op["outputs"]}
             op = producer.get(int(outputs[0]["index"]))
@@ -184,7 +193,26 @@ class Classifier:
 
     def _check_tensors(self, side: str) -> None:
         inp = self.interpreter.get_input_details()[0]
-        out = self.interpreter.get_output_details()[0]
+        outputs = self.interpreter.get_output_details()
+        described = self.sidecar.get("embedding")
+        if len(outputs) not in (1, 2) or (len(outputs) == 2) != isinstance(described, dict):
+            raise ModelError(
+                side,
+                f"the model has {len(outputs)} outputs; the sidecar "
+                + ("describes an embedding" if isinstance(described, dict) else "describes no embedding"),
+            )
+        # The scores are the output with one value per label; the other one (if any) is the embedding.
+        out = min(outputs, key=lambda d: int(np.prod(d["shape"])) != len(self.labels))
+        self.scores_tensor = int(out["index"])
+        if isinstance(described, dict):
+            extra = next(d for d in outputs if int(d["index"]) != self.scores_tensor)
+            size, dtype = int(np.prod(extra["shape"])), np.dtype(extra["dtype"]).name
+            if size != int(described.get("size", -1)) or dtype != "float32":
+                raise ModelError(
+                    side,
+                    f"embedding output is {size} x {dtype}, the sidecar says "
+                    f"{described.get('size')} x float32",
+                )
         features.check_params(self.params, tuple(int(d) for d in inp["shape"]), str(self.model_path))
         for what, detail, quant in (("input", inp, self.input_quant), ("output", out, self.output_quant)):
             dtype = np.dtype(detail["dtype"]).name
@@ -209,7 +237,6 @@ class Classifier:
     def scores(self, feature: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         """Class probabilities for one feature (float, as `features.compute` returns it)."""
         inp = self.interpreter.get_input_details()[0]
-        out = self.interpreter.get_output_details()[0]
         t0 = time.perf_counter()
         x = feature.reshape(self.input_shape)
         if self.input_quant.dtype == "int8":
@@ -220,7 +247,7 @@ class Classifier:
         t1 = time.perf_counter()
         self.interpreter.set_tensor(inp["index"], x)
         self.interpreter.invoke()
-        raw: npt.NDArray[Any] = np.asarray(self.interpreter.get_tensor(out["index"])).reshape(-1)
+        raw: npt.NDArray[Any] = np.asarray(self.interpreter.get_tensor(self.scores_tensor)).reshape(-1)
         t2 = time.perf_counter()
         if self.output_quant.dtype == "int8":
             probs: npt.NDArray[np.float32] = (
@@ -234,6 +261,20 @@ class Classifier:
     @property
     def has_embedding(self) -> bool:
         return self.embedding_tensor is not None
+
+    @property
+    def window_samples(self) -> int:
+        """Samples (16 kHz) of the window this model classifies: what the trigger must cut for it."""
+        return self.params.window_samples
+
+    def embed(self, samples: npt.NDArray[Any], rate: int = features.SAMPLE_RATE) -> npt.NDArray[np.float32]:
+        """The embedding of one window of audio (for the encoder model: its pooled features, 768 values)."""
+        if self.embedding_tensor is None:
+            raise ModelError(str(self.model_path), "no embedding (load it with embedding=True)")
+        self.scores(features.compute(samples, self.params, rate))
+        embedding = self.read_embedding()
+        assert embedding is not None
+        return embedding
 
     def read_embedding(self) -> npt.NDArray[np.float32] | None:
         """The embedding of the feature the last `scores` call classified (None without ``embedding``)."""
@@ -257,7 +298,8 @@ class Classifier:
         )
 
     def classify(self, samples: npt.NDArray[Any], rate: int = features.SAMPLE_RATE) -> Prediction:
-        """One window of audio (int16 units or int16), any rate, exactly as the daemon does it."""
+        """One window of audio (int16 units or int16), any rate, exactly as the daemon does it (a window of
+        another length than `window_samples` is zero-padded or cut at the end: see `features.compute`)."""
         t0 = time.perf_counter()
         feature = features.compute(samples, self.params, rate)
         t1 = time.perf_counter()

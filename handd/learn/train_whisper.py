@@ -1,0 +1,626 @@
+"""`handd train --arch whisper`: a head on the pretrained Whisper tiny.en encoder, one TFLite graph.
+
+1. `handd.learn.data` splits DATA by speaker; `handd.learn.synth` adds synthetic speech (and extra clips of
+   the near-words, "often", "of", "won", ...) to train only.
+2. The encoder is converted once (`handd.learn.encoder`, float32) and every window's encoder output
+   (75 steps x 384) is computed once, in 2 processes, and cached under ``--cache`` keyed by everything that
+   decides it. Training windows: ``copies`` augmented 1.5 s windows per clip (`RoomAugmenter`: speed,
+   pitch, simulated rooms, background recordings and babble at 0-30 dB, band-limiting, level) and hard
+   negatives labelled ``unknown``: background alone, and half-words (the word cut at the window's edge).
+   Validation and test: each clip's clean 1.5 s window and the same window over the background noise at
+   5-30 dB SNR (`augment.noisy_window`).
+3. The head (mean and max over time, dense, dropout, dense) trains on the cached features in minutes; the
+   epoch and the unknown bias are chosen on the validation speakers, speaker-balanced (each speaker weighs
+   the same within a class), at the daemon's threshold.
+4. Encoder and head are converted into one TFLite graph with two outputs (scores and the pooled encoder
+   features, the embedding); the sidecar carries the feature (Whisper's log-mel, 1.5 s), provenance (the
+   wheel and the sha256 of its weights file), licence, metrics per split and per source.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from handd import __version__
+from handd.errors import AudioError, TrainingError
+from handd.learn import data, encoder, evaluate, synth
+from handd.learn.augment import NOISY_SNR_DB, RoomAugmenter, RoomAugmentSettings, noisy_window
+from handd.learn.data import Clip
+from handd.learn.train import write_sidecar
+from handd.listen import features, wavfile
+from handd.listen.classifier import LABELS, SIDECAR_FORMAT, Classifier, sha256_of
+from handd.settings import setting
+
+NEAR_WORDS: tuple[str, ...] = ("often", "of", "won", "to", "tree", "for", "fife", "hero", "own")
+"""Words that sound like a command (issue 14): synthesized again, ``near_word_clips`` each."""
+PARAMS = features.WHISPER
+CACHE_VERSION = "whisper-v1"
+
+
+@dataclass(frozen=True)
+class WhisperTrainSettings:
+    """One training run of the encoder model's head."""
+
+    epochs: int = setting(40, "most epochs over the cached features", min=1)
+    batch_size: int = setting(256, "windows per step", min=1)
+    learning_rate: float = setting(1e-3, "Adam's initial step size (cosine-decayed)", min=0)
+    hidden: int = setting(256, "units of the head's hidden layer", min=1)
+    dropout: float = setting(0.3, "dropout before and after the hidden layer", min=0, max=0.9)
+    copies: int = setting(3, "augmented windows per training clip", min=1)
+    noise_windows: int = setting(600, "background-only training windows (unknown)", min=0)
+    half_word_windows: int = setting(800, "half-word training windows (unknown)", min=0)
+    near_word_clips: int = setting(20, "extra synthetic clips per near-word", min=0)
+    seed: int = setting(0, "fixes the split, the augmentation, the weights and the batch order")
+    synth: bool = setting(True, "add synthesized speech to the training set")
+    processes: int = setting(2, "feature workers", min=1)
+    quantization: str = setting("float32", "float32, float16 or dynamic_int8 (weights)")
+    threshold: float = setting(0.7, "the daemon's decision threshold, at which the unknown bias is chosen")
+    unknown_accepted_target: float = setting(
+        0.015, "validation unknown accepted (speaker-balanced, at threshold) the unknown bias aims at", min=0
+    )
+    max_minutes: float = setting(60.0, "stop training after this many minutes (wall clock)", min=0)
+
+
+@dataclass
+class EncodedSet:
+    """Encoder outputs of a set of windows, with what they are."""
+
+    x: npt.NDArray[np.float16]
+    """(n, steps, width) encoder outputs."""
+    y: npt.NDArray[np.int64]
+    sources: list[str]
+    speakers: list[str]
+    mels: npt.NDArray[np.float32] | None = None
+    """(n, n_mels, frames) log-mel inputs (validation and test only: to score the exported model)."""
+
+
+Mode = Literal["augmented", "clean", "noisy", "noise_only", "half_word"]
+
+
+def main(args: Any) -> int:
+    settings = WhisperTrainSettings(
+        seed=args.seed,
+        synth=args.synth == "on",
+        max_minutes=args.max_minutes,
+        quantization=getattr(args, "quantization", None) or "float32",
+        **({"epochs": args.epochs} if args.epochs else {}),
+    )
+    try:
+        run(args.data, args.out, settings, Path(args.cache), args.report)
+    except TrainingError as error:
+        print(f"handd train: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def run(
+    data_dir: Path,
+    out: Path,
+    settings: WhisperTrainSettings,
+    cache: Path,
+    report_dir: Path | None = None,
+    augment_settings: RoomAugmentSettings | None = None,
+    synth_settings: synth.SynthSettings | None = None,
+    weights_path: Path | None = None,
+) -> dict[str, Any]:
+    """Train the head, export encoder + head, evaluate; writes ``out``, its sidecar and the report.
+    ``weights_path`` replaces the wheel's model.bin (tests: a tiny random encoder)."""
+    started = time.monotonic()
+    if settings.quantization not in encoder.QUANTIZATIONS:
+        raise TrainingError(f"quantization {settings.quantization!r} is not one of {encoder.QUANTIZATIONS}")
+    if weights_path is None:
+        weights_path, provenance = encoder.weights_source()
+    else:
+        provenance = {"file": str(weights_path), "sha256": sha256_of(weights_path), "licence": "test"}
+    weights = encoder.EncoderWeights.from_ct2(encoder.read_ct2(weights_path))
+    frames = PARAMS.shape[1]
+    encoder_path = cache / "whisper" / f"encoder-{provenance['sha256'][:16]}-{frames}.tflite"
+    if not encoder_path.is_file():
+        print(f"converting the encoder to {encoder_path}", flush=True)
+        encoder_path.parent.mkdir(parents=True, exist_ok=True)
+        encoder_path.with_suffix(".part").write_bytes(encoder.convert(weights, frames, "float32"))
+        encoder_path.with_suffix(".part").replace(encoder_path)
+
+    dataset = data.load_folder(data_dir, settings.seed)
+    train_clips = dataset.select("train")
+    val_clips, test_clips = dataset.select("val"), dataset.select("test")
+    if not val_clips:
+        raise TrainingError(f"{data_dir}: no validation speakers (need a source with 3 or more speakers)")
+    noise = [wavfile.read(path) for path in dataset.noise]
+    rng = np.random.default_rng([settings.seed, 11])
+    unknown_train = [c for c in train_clips if c.label == "unknown"]
+    talkers = [
+        wavfile.read(unknown_train[int(i)].path)
+        for i in rng.choice(len(unknown_train), size=min(300, len(unknown_train)), replace=False)
+    ]
+    augment_cfg = augment_settings or RoomAugmentSettings(window_samples=PARAMS.window_samples)
+    from handd.learn.augment import simulated_room_impulses
+
+    impulses = simulated_room_impulses(augment_cfg.rooms, settings.seed)
+    augmenter = RoomAugmenter(augment_cfg, noise, talkers, impulses)
+    noise_anchor = Clip(Path(data_dir), "unknown", "(background)", "background", "background", "train")
+
+    context = _Context(encoder_path, augmenter, settings.seed, settings.processes)
+    # Real speech first (validation, test, training), then the synthetic clips: one cache file each.
+    sets: dict[str, EncodedSet] = {}
+    for name, clips in (("val", val_clips), ("test", test_clips)):
+        sets[name] = encoded_set(clips, "clean", 1, cache, context, augment_cfg, keep_mels=True)
+        if noise:
+            sets[f"{name} noisy"] = encoded_set(
+                clips, "noisy", 1, cache, context, augment_cfg, keep_mels=True
+            )
+    print(f"encoder features: {len(train_clips)} real training clips x {settings.copies}", flush=True)
+    sets["train"] = encoded_set(train_clips, "augmented", settings.copies, cache, context, augment_cfg)
+    sets["noise_only"] = encoded_set(
+        [noise_anchor] * settings.noise_windows, "noise_only", 1, cache, context, augment_cfg
+    )
+    synthetic: list[Clip] = []
+    if settings.synth:
+        synth_cfg = synth_settings or synth.SynthSettings(seed=settings.seed)
+        print(f"synthesizing speech into {cache / 'synth'} (cached)", flush=True)
+        synthetic = synth.synthesize(cache / "synth", synth_cfg)
+        if settings.near_word_clips:
+            near = synth.SynthSettings(
+                per_command=0,
+                per_unknown=settings.near_word_clips,
+                seed=synth_cfg.seed + 1,
+                processes=synth_cfg.processes,
+                engines=synth_cfg.engines,
+                shares=synth_cfg.shares,
+            )
+            synthetic += synth.synthesize(cache / "synth", near, words=NEAR_WORDS)
+    if synthetic:
+        print(f"encoder features: {len(synthetic)} synthetic training clips x {settings.copies}", flush=True)
+        sets["synthetic"] = encoded_set(synthetic, "augmented", settings.copies, cache, context, augment_cfg)
+    commands = [c for c in train_clips + synthetic if c.label != "unknown"]
+    negatives_from = [commands[int(i)] for i in rng.integers(0, len(commands), settings.half_word_windows)]
+    print(f"encoder features: {len(negatives_from)} half-word windows", flush=True)
+    sets["half_word"] = encoded_set(negatives_from, "half_word", 1, cache, context, augment_cfg)
+    print(f"encoder features ready in {(time.monotonic() - started) / 60:.1f} min", flush=True)
+    train_set = _concat([sets[k] for k in ("train", "synthetic", "noise_only", "half_word") if k in sets])
+
+    head, history, unknown_bias = fit_head(train_set, sets["val"], settings, time.monotonic())
+    out.parent.mkdir(parents=True, exist_ok=True)
+    blob = encoder.convert(weights, frames, settings.quantization, head=head)  # type: ignore[arg-type]
+    partial = out.with_suffix(".part")
+    partial.write_bytes(blob)
+    partial.replace(out)
+    sidecar = _sidecar(out, settings, augment_cfg, provenance, dataset, synthetic, train_set, unknown_bias)
+    sidecar["training"]["epochs_run"] = len(history["loss"])
+    write_sidecar(out, sidecar)
+    classifier = Classifier.load(out)
+
+    report = evaluate.Report(title=f"whisper ({out.name})")
+    metrics: dict[str, Any] = {}
+    for name in ("val", "test", "val noisy", "test noisy"):
+        if name not in sets or not len(sets[name].y):
+            continue
+        chosen = sets[name]
+        assert chosen.mels is not None
+        probs = np.stack([classifier.scores(m.astype(np.float32)) for m in chosen.mels]).astype(np.float32)
+        metrics[name] = split_metrics(chosen, probs, settings.threshold)
+        report.add(name, f"tflite {settings.quantization}", chosen.y, probs, chosen.sources)
+    sidecar["metrics"] = metrics
+    sidecar["training"]["minutes"] = round((time.monotonic() - started) / 60, 1)
+    write_sidecar(out, sidecar)
+    folder = report_dir or out.parent / f"{out.stem}-report"
+    report.history = history
+    text = report.write(folder)
+    text += "\n" + speaker_balanced_markdown(metrics, settings.threshold)
+    (folder / "summary.md").write_text(text)
+    print(text, flush=True)
+    print(f"handd train: {out} in {sidecar['training']['minutes']} min", flush=True)
+    return sidecar
+
+
+# ---------------------------------------------------------------------------------------------- features
+
+
+@dataclass
+class _Context:
+    encoder_path: Path
+    augmenter: RoomAugmenter
+    seed: int
+    processes: int
+
+
+_WORKER: _Context | None = None
+_INTERPRETER: Any = None
+
+
+def encoded_set(
+    clips: Sequence[Clip],
+    mode: Mode,
+    copies: int,
+    cache: Path,
+    context: _Context,
+    augment_cfg: RoomAugmentSettings,
+    keep_mels: bool = False,
+) -> EncodedSet:
+    """Encoder outputs of ``clips``' windows (``copies`` each), cached on disk."""
+    key = _cache_key(clips, mode, copies, context, augment_cfg)
+    path = cache / "whisper" / f"{mode}-{key}.npz"
+    sources = [clip.source for clip in clips for _ in range(copies)]
+    speakers = [clip.speaker for clip in clips for _ in range(copies)]
+    y = np.repeat(np.array([LABELS.index(clip.label) for clip in clips], np.int64), copies)
+    if path.is_file():
+        stored = np.load(path)
+        return EncodedSet(stored["x"], y, sources, speakers, stored["mels"] if keep_mels else None)
+    global _WORKER
+    _WORKER = context
+    jobs = [(i, clip.path, mode, copies) for i, clip in enumerate(clips)]
+    steps = (PARAMS.shape[1] - 1) // 2 + 1
+    x: npt.NDArray[np.float16] | None = None
+    mels = np.zeros(
+        (len(jobs) * copies, *PARAMS.shape) if keep_mels else (len(jobs) * copies, 1, 1), np.float32
+    )
+    progress = _progress(len(jobs), f"{mode} windows")
+    if len(jobs) > 50 and context.processes > 1:
+        import multiprocessing
+
+        with multiprocessing.get_context("fork").Pool(context.processes) as pool:
+            results = pool.imap(_encode_job, jobs, chunksize=16)
+            for i, (block, mel) in enumerate(results):
+                if x is None:
+                    x = np.zeros((len(jobs) * copies, steps, block.shape[-1]), np.float16)
+                x[i * copies : (i + 1) * copies] = block
+                if keep_mels:
+                    mels[i * copies : (i + 1) * copies] = mel
+                progress(i + 1)
+    else:
+        for i, job in enumerate(jobs):
+            block, mel = _encode_job(job)
+            if x is None:
+                x = np.zeros((len(jobs) * copies, steps, block.shape[-1]), np.float16)
+            x[i * copies : (i + 1) * copies] = block
+            if keep_mels:
+                mels[i * copies : (i + 1) * copies] = mel
+            progress(i + 1)
+    progress(None)
+    if x is None:
+        x = np.zeros((0, steps, 1), np.float16)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    stored_mels = mels if keep_mels else np.zeros((0, 1, 1), np.float32)
+    np.savez(path.with_suffix(".part.npz"), x=x, mels=stored_mels)
+    path.with_suffix(".part.npz").replace(path)
+    return EncodedSet(x, y, sources, speakers, mels if keep_mels else None)
+
+
+def _progress(total: int, what: str) -> Any:
+    """A tqdm bar on a TTY; quiet otherwise (a line at the end)."""
+    started = time.monotonic()
+    bar = None
+    if sys.stderr.isatty():
+        try:
+            from tqdm import tqdm
+
+            bar = tqdm(total=total, desc=what, unit="clip", leave=False)
+        except ImportError:
+            bar = None
+    last = [0]
+
+    def update(done: int | None) -> None:
+        if done is None:
+            if bar is not None:
+                bar.close()
+            print(f"  {total} {what} in {time.monotonic() - started:.0f} s", flush=True)
+            return
+        if bar is not None:
+            bar.update(done - last[0])
+        last[0] = done
+
+    return update
+
+
+def _encode_job(job: tuple[int, Path, Mode, int]) -> tuple[npt.NDArray[np.float16], npt.NDArray[np.float32]]:
+    global _INTERPRETER
+    index, path, mode, copies = job
+    assert _WORKER is not None
+    context = _WORKER
+    if _INTERPRETER is None:
+        from handd.listen.classifier import make_interpreter
+
+        _INTERPRETER = make_interpreter(context.encoder_path, threads=1)
+    interpreter = _INTERPRETER
+    rng = np.random.default_rng([context.seed, index, _MODE_SEED[mode]])
+    samples = np.zeros(1)
+    if mode != "noise_only":
+        try:
+            samples = wavfile.read(path)
+        except AudioError as error:
+            raise TrainingError(str(error)) from error
+    window_samples = context.augmenter.settings.window_samples
+    outs, mels = [], []
+    for _ in range(copies):
+        if mode == "augmented":
+            window = context.augmenter(samples, rng)
+        elif mode == "noise_only":
+            window = context.augmenter.noise_only(rng)
+        elif mode == "half_word":
+            window = context.augmenter.half_word(samples, rng)
+        elif mode == "noisy":
+            window = noisy_window(
+                wavfile.one_second(samples, window_samples), context.augmenter.noise, context.seed, index
+            )
+        else:
+            window = wavfile.one_second(samples, window_samples)
+        mel = features.compute(window, PARAMS)
+        inp = interpreter.get_input_details()[0]
+        interpreter.set_tensor(inp["index"], mel[None])
+        interpreter.invoke()
+        out = interpreter.get_tensor(interpreter.get_output_details()[0]["index"])[0]
+        outs.append(out.astype(np.float16))
+        mels.append(mel)
+    return np.stack(outs), np.stack(mels)
+
+
+_MODE_SEED: dict[str, int] = {"augmented": 0, "clean": 1, "noisy": 2, "noise_only": 3, "half_word": 4}
+
+
+def _cache_key(
+    clips: Sequence[Clip], mode: Mode, copies: int, context: _Context, augment_cfg: RoomAugmentSettings
+) -> str:
+    digest = hashlib.sha1()
+    decided_by: dict[str, Any] = {"mode": mode, "copies": copies, "seed": context.seed}
+    if mode in ("augmented", "noise_only", "half_word"):
+        decided_by["augment"] = asdict(augment_cfg)
+    if mode == "noisy":
+        decided_by["noisy_snr_db"] = list(NOISY_SNR_DB)
+    digest.update(
+        json.dumps(
+            [PARAMS.to_dict(), decided_by, context.encoder_path.name, CACHE_VERSION], sort_keys=True
+        ).encode()
+    )
+    for clip in clips:
+        stat = clip.path.stat()
+        digest.update(f"{clip.path}|{stat.st_size}|{stat.st_mtime_ns}|{clip.label}\n".encode())
+    return digest.hexdigest()[:20]
+
+
+def _concat(sets: Sequence[EncodedSet]) -> EncodedSet:
+    return EncodedSet(
+        np.concatenate([s.x for s in sets if len(s.y)]),
+        np.concatenate([s.y for s in sets]),
+        [src for s in sets for src in s.sources],
+        [spk for s in sets for spk in s.speakers],
+    )
+
+
+# -------------------------------------------------------------------------------------------------- head
+
+
+def build_head(steps: int, width: int, hidden: int, dropout: float) -> Any:
+    """Encoder features (steps, width) -> mean and max over time -> dense -> probabilities."""
+    import keras
+
+    inputs = keras.Input((steps, width), name="encoded")
+    pooled = keras.layers.Concatenate(name="pool")(
+        [keras.layers.GlobalAveragePooling1D()(inputs), keras.layers.GlobalMaxPooling1D()(inputs)]
+    )
+    x = keras.layers.Dropout(dropout / 2, name="drop_in")(pooled)
+    x = keras.layers.Dense(hidden, activation="relu", name="hidden")(x)
+    x = keras.layers.Dropout(dropout, name="drop")(x)
+    logits = keras.layers.Dense(len(LABELS), name="logits")(x)
+    outputs = keras.layers.Softmax(name="scores")(logits)
+    return keras.Model(inputs, outputs, name="whisper_head")
+
+
+def _class_weights(y: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
+    counts = np.bincount(y, minlength=len(LABELS)).astype(np.float64)
+    weights = np.where(counts > 0, np.sqrt(counts.sum() / (len(LABELS) * np.maximum(counts, 1))), 0.0)
+    return np.asarray(weights[y], np.float32)
+
+
+def calibrated(
+    probs: npt.NDArray[np.float32], chosen: EncodedSet, threshold: float, target: float
+) -> tuple[float, dict[str, Any]]:
+    """The unknown-logit bias that keeps speaker-balanced unknown accepted at ``threshold`` at or below
+    ``target`` with the best speaker-balanced accuracy (or the lowest unknown accepted), and its scores."""
+    unknown = LABELS.index("unknown")
+    log_probs = np.log(np.maximum(probs, 1e-9))
+    best: tuple[bool, float, float] | None = None
+    chosen_bias: tuple[float, dict[str, Any]] = (0.0, {})
+    for bias in np.arange(-2.0, 8.01, 0.25):
+        shifted = log_probs.copy()
+        shifted[:, unknown] += bias
+        shifted = np.exp(shifted - shifted.max(axis=1, keepdims=True))
+        shifted /= shifted.sum(axis=1, keepdims=True)
+        scores = evaluate.speaker_balanced(chosen.y, evaluate.decide(shifted, threshold), chosen.speakers)
+        reached = scores["unknown_accepted"] <= target
+        key = (reached, scores["balanced_accuracy"] if reached else -scores["unknown_accepted"], -abs(bias))
+        if best is None or key > best:
+            best, chosen_bias = key, (float(bias), scores)
+    return chosen_bias
+
+
+def fit_head(
+    train_set: EncodedSet, val_set: EncodedSet, settings: WhisperTrainSettings, started: float
+) -> tuple[Any, dict[str, list[float]], float]:
+    """Train the head; keep the epoch best at calibrated speaker-balanced validation accuracy; write the
+    unknown bias into the last layer. Returns (head, history, unknown bias)."""
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    import keras
+    import tensorflow as tf
+
+    keras.utils.set_random_seed(settings.seed)
+    tf.config.experimental.enable_op_determinism()
+    steps, width = train_set.x.shape[1], train_set.x.shape[2]
+    head = build_head(steps, width, settings.hidden, settings.dropout)
+    steps_total = settings.epochs * int(np.ceil(len(train_set.y) / settings.batch_size))
+    schedule = keras.optimizers.schedules.CosineDecay(settings.learning_rate, steps_total, alpha=0.05)
+    head.compile(optimizer=keras.optimizers.Adam(schedule), loss="sparse_categorical_crossentropy")
+    weights = _class_weights(train_set.y)
+    history: dict[str, list[float]] = {
+        k: [] for k in ("loss", "accuracy", "val_loss", "val_accuracy", "val_balanced_accuracy")
+    }
+    x = train_set.x.astype(np.float32)
+    val_x = val_set.x.astype(np.float32)
+    best: tuple[float, Any, int, float] = (-1.0, head.get_weights(), 0, 0.0)
+    for epoch in range(1, settings.epochs + 1):
+        t0 = time.monotonic()
+        result = head.fit(
+            x,
+            train_set.y,
+            sample_weight=weights,
+            batch_size=settings.batch_size,
+            epochs=1,
+            shuffle=True,
+            verbose=0,
+        )
+        probs = head.predict(val_x, batch_size=512, verbose=0)
+        train_probs = head.predict(x[:: max(1, len(x) // 4000)], batch_size=512, verbose=0)
+        val_loss = float(np.mean(-np.log(np.maximum(probs[np.arange(len(val_set.y)), val_set.y], 1e-7))))
+        plain = evaluate.speaker_balanced(val_set.y, evaluate.decide(probs), val_set.speakers)
+        bias, scores = calibrated(probs, val_set, settings.threshold, settings.unknown_accepted_target)
+        history["loss"].append(float(result.history["loss"][-1]))
+        history["accuracy"].append(
+            float(np.mean(np.argmax(train_probs, 1) == train_set.y[:: max(1, len(x) // 4000)]))
+        )
+        history["val_loss"].append(val_loss)
+        history["val_accuracy"].append(float(np.mean(np.argmax(probs, 1) == val_set.y)))
+        history["val_balanced_accuracy"].append(plain["balanced_accuracy"])
+        marker = ""
+        if scores["balanced_accuracy"] > best[0]:
+            best = (scores["balanced_accuracy"], head.get_weights(), epoch, bias)
+            marker = " *"
+        print(
+            f"epoch {epoch:3d}/{settings.epochs}  loss {history['loss'][-1]:.4f}  val_loss {val_loss:.4f}"
+            f"  val speaker-balanced {plain['balanced_accuracy']:.4f}"
+            f" (unknown accepted {plain['unknown_accepted']:.4f}); at {settings.threshold:g} with bias"
+            f" {bias:.2f}: {scores['balanced_accuracy']:.4f} / {scores['unknown_accepted']:.4f}"
+            f"  {time.monotonic() - t0:.0f} s{marker}",
+            flush=True,
+        )
+        if (time.monotonic() - started) / 60 > settings.max_minutes:
+            print(f"time box: stopping after {settings.max_minutes} minutes", flush=True)
+            break
+    score, best_weights, best_epoch, bias = best
+    head.set_weights(best_weights)
+    layer = head.get_layer("logits")
+    kernel, offsets = layer.get_weights()
+    offsets[LABELS.index("unknown")] += bias
+    layer.set_weights([kernel, offsets])
+    print(
+        f"kept epoch {best_epoch}: unknown bias {bias:.2f}, calibrated validation speaker-balanced accuracy"
+        f" {score:.4f} at threshold {settings.threshold:g}",
+        flush=True,
+    )
+    return head, history, bias
+
+
+# ------------------------------------------------------------------------------------------------ report
+
+
+def split_metrics(chosen: EncodedSet, probs: npt.NDArray[np.float32], threshold: float) -> dict[str, Any]:
+    """Speaker-balanced scores at the top label and at ``threshold``, overall and per source."""
+    result: dict[str, Any] = {}
+    sources = np.array(chosen.sources)
+    speakers = np.array(chosen.speakers)
+    for rule, t in (("top", 0.0), (f"at {threshold:g}", threshold)):
+        predicted = evaluate.decide(probs, t)
+        entry = evaluate.speaker_balanced(chosen.y, predicted, chosen.speakers)
+        entry["clip_accuracy"] = float(np.mean(predicted == chosen.y))
+        entry["by_source"] = {
+            source: evaluate.speaker_balanced(
+                chosen.y[sources == source], predicted[sources == source], list(speakers[sources == source])
+            )
+            for source in sorted(set(chosen.sources))
+        }
+        result[rule] = entry
+    return result
+
+
+def speaker_balanced_markdown(metrics: dict[str, Any], threshold: float) -> str:
+    lines = [
+        "Speaker-balanced (each speaker weighs the same within a class):",
+        "",
+        "| split | rule | source | speakers | clips | balanced acc | unknown accepted |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for split, by_rule in metrics.items():
+        for rule, entry in by_rule.items():
+            rows = [("all", entry), *entry["by_source"].items()]
+            for source, m in rows:
+                lines.append(
+                    f"| {split} | {rule} | {source} | {m['speakers']} | {m['clips']} | "
+                    f"{100 * m['balanced_accuracy']:.1f} % | {100 * m['unknown_accepted']:.1f} % |"
+                )
+    return "\n".join(lines) + "\n"
+
+
+def _sidecar(
+    out: Path,
+    settings: WhisperTrainSettings,
+    augment_cfg: RoomAugmentSettings,
+    provenance: dict[str, Any],
+    dataset: data.Dataset,
+    synthetic: list[Clip],
+    train_set: EncodedSet,
+    unknown_bias: float,
+) -> dict[str, Any]:
+    side: dict[str, Any] = {
+        "format": SIDECAR_FORMAT,
+        "handd_version": __version__,
+        "architecture": "whisper",
+        "description": "Whisper tiny.en encoder (pretrained, frozen) + mean/max pooling + dense head",
+        "labels": list(LABELS),
+        "feature": PARAMS.to_dict(),
+        "quantization": settings.quantization,
+        "embedding": {
+            "size": 2 * int(train_set.x.shape[2]),
+            "what": "mean and max over time of the encoder's output (ln_post), concatenated",
+        },
+        "licence": "MIT (Whisper weights: MIT, OpenAI; the head: handd's MIT)",
+        "provenance": provenance,
+        "seed": settings.seed,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "training": {**asdict(settings), "unknown_bias": unknown_bias, "augment": asdict(augment_cfg)},
+        "training_data": {
+            "folder": Path(dataset.root).name,
+            "sources": sorted({clip.source for clip in dataset.clips}),
+            "split": {name: data.summary(dataset.select(name)) for name in data.SPLITS},
+            "synthetic": data.summary(synthetic) if synthetic else {"clips": 0},
+            "training_windows": len(train_set.y),
+            "validation_and_test": "real speech only, speakers disjoint from training",
+            "noisy_validation_and_test": (
+                f"each val/test clip once more over the background noise at {NOISY_SNR_DB[0]:g}-"
+                f"{NOISY_SNR_DB[1]:g} dB SNR"
+            ),
+        },
+    }
+    side.update(_tensor_entries(out))
+    return side
+
+
+def _tensor_entries(model_path: Path) -> dict[str, Any]:
+    """The sidecar's input and output (the scores) entries, read from the model."""
+    from handd.listen.classifier import make_interpreter
+
+    interpreter = make_interpreter(model_path)
+    outputs = interpreter.get_output_details()
+    scores = next(d for d in outputs if int(np.prod(d["shape"])) == len(LABELS))
+    entries: dict[str, Any] = {}
+    for what, detail in (("input", interpreter.get_input_details()[0]), ("output", scores)):
+        scale, zero_point = detail["quantization"]
+        entries[what] = {
+            "shape": [int(d) for d in detail["shape"]],
+            "quantization": {
+                "dtype": np.dtype(detail["dtype"]).name,
+                "scale": float(scale),
+                "zero_point": int(zero_point),
+            },
+        }
+    entries["tflite_sha256"] = sha256_of(model_path)
+    return entries
