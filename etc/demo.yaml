@@ -6,7 +6,7 @@ audio:
   loop: true
   realtime: true
 model:
-  path: ../models/kws.tflite
+  path: ../models/whisper.tflite
 hardware:
   driver: simulated
 control:

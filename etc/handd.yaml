@@ -34,12 +34,15 @@ audio:
     stall_timeout_s: 2.0
 
 model:
-  # the keyword model; its .json sidecar (labels, feature parameters, sha256) must sit beside it
-  path: /opt/handd/share/handd/models/kws.tflite
-  # TFLite interpreter threads (1 is enough: about a millisecond per utterance)
+  # the keyword model; its .json sidecar (labels, feature parameters, window, sha256) must sit beside it.
+  # whisper.tflite: the Whisper tiny.en encoder + head (1.5 s windows, about 30 ms of one core per
+  # utterance); kws.tflite: the int8 DS-CNN (1 s, about 1 ms), the low-power option; paper.tflite: the
+  # paper's Table I (docs/MODEL.md)
+  path: /opt/handd/share/handd/models/whisper.tflite
+  # TFLite interpreter threads (1 is enough)
   threads: 1
-  # XNNPACK delegate: 3x faster for the shipped kws int8 model here, but slower for the paper model
-  # (set false for it); see bench/results/REPORT.md
+  # XNNPACK delegate: 3x faster for the kws int8 model here and used for the whisper model's float
+  # matrix products, but slower for the paper model (set false for it); see bench/results/REPORT.md
   xnnpack: true
   # the speaker encoder owner-only matches voices with (GE2E, docs/ENROLL.md); empty: the keyword
   # model's own embedding (much weaker at telling voices apart)

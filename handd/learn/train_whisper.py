@@ -68,7 +68,7 @@ class WhisperTrainSettings:
     quantization: str = setting("float32", "float32, float16 or dynamic_int8 (weights)")
     threshold: float = setting(0.7, "the daemon's decision threshold, at which the unknown bias is chosen")
     unknown_accepted_target: float = setting(
-        0.015, "validation unknown accepted (speaker-balanced, at threshold) the unknown bias aims at", min=0
+        0.01, "validation unknown accepted (speaker-balanced, at threshold) the unknown bias aims at", min=0
     )
     max_minutes: float = setting(60.0, "stop training after this many minutes (wall clock)", min=0)
 
@@ -193,6 +193,8 @@ def run(
 
     head, history, unknown_bias = fit_head(train_set, sets["val"], settings, time.monotonic())
     out.parent.mkdir(parents=True, exist_ok=True)
+    head_path = cache / "whisper" / f"head-{out.stem}-seed{settings.seed}.keras"
+    head.save(head_path)  # to export other quantizations without training again
     blob = encoder.convert(weights, frames, settings.quantization, head=head)  # type: ignore[arg-type]
     partial = out.with_suffix(".part")
     partial.write_bytes(blob)
@@ -402,19 +404,42 @@ def _concat(sets: Sequence[EncodedSet]) -> EncodedSet:
 
 
 def build_head(steps: int, width: int, hidden: int, dropout: float) -> Any:
-    """Encoder features (steps, width) -> mean and max over time -> dense -> probabilities."""
+    """Encoder features (steps, width) -> mean and max over time -> dense -> probabilities (what ships)."""
     import keras
 
     inputs = keras.Input((steps, width), name="encoded")
     pooled = keras.layers.Concatenate(name="pool")(
         [keras.layers.GlobalAveragePooling1D()(inputs), keras.layers.GlobalMaxPooling1D()(inputs)]
     )
-    x = keras.layers.Dropout(dropout / 2, name="drop_in")(pooled)
+    return keras.Model(inputs, _dense_layers(pooled, hidden, dropout), name="whisper_head")
+
+
+def build_pooled_head(size: int, hidden: int, dropout: float) -> Any:
+    """The same head from the pooled features (`encoder.pooled`) on: what trains (the pooling is fixed, so
+    it is done once, and an epoch takes seconds)."""
+    import keras
+
+    inputs = keras.Input((size,), name="pooled")
+    return keras.Model(inputs, _dense_layers(inputs, hidden, dropout), name="whisper_pooled_head")
+
+
+def _dense_layers(x: Any, hidden: int, dropout: float) -> Any:
+    import keras
+
+    x = keras.layers.Dropout(dropout / 2, name="drop_in")(x)
     x = keras.layers.Dense(hidden, activation="relu", name="hidden")(x)
     x = keras.layers.Dropout(dropout, name="drop")(x)
     logits = keras.layers.Dense(len(LABELS), name="logits")(x)
-    outputs = keras.layers.Softmax(name="scores")(logits)
-    return keras.Model(inputs, outputs, name="whisper_head")
+    return keras.layers.Softmax(name="scores")(logits)
+
+
+def pool_all(x: npt.NDArray[np.float16], chunk: int = 2000) -> npt.NDArray[np.float32]:
+    """`encoder.pooled` of many windows' encoder outputs, a chunk at a time (float16 in, float32 out)."""
+    if not len(x):
+        return np.zeros((0, 2 * x.shape[-1]), np.float32)
+    return np.concatenate(
+        [encoder.pooled(x[i : i + chunk].astype(np.float32)) for i in range(0, len(x), chunk)]
+    )
 
 
 def _class_weights(y: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
@@ -457,7 +482,7 @@ def fit_head(
     keras.utils.set_random_seed(settings.seed)
     tf.config.experimental.enable_op_determinism()
     steps, width = train_set.x.shape[1], train_set.x.shape[2]
-    head = build_head(steps, width, settings.hidden, settings.dropout)
+    head = build_pooled_head(2 * width, settings.hidden, settings.dropout)
     steps_total = settings.epochs * int(np.ceil(len(train_set.y) / settings.batch_size))
     schedule = keras.optimizers.schedules.CosineDecay(settings.learning_rate, steps_total, alpha=0.05)
     head.compile(optimizer=keras.optimizers.Adam(schedule), loss="sparse_categorical_crossentropy")
@@ -465,8 +490,8 @@ def fit_head(
     history: dict[str, list[float]] = {
         k: [] for k in ("loss", "accuracy", "val_loss", "val_accuracy", "val_balanced_accuracy")
     }
-    x = train_set.x.astype(np.float32)
-    val_x = val_set.x.astype(np.float32)
+    x = pool_all(train_set.x)
+    val_x = pool_all(val_set.x)
     best: tuple[float, Any, int, float] = (-1.0, head.get_weights(), 0, 0.0)
     for epoch in range(1, settings.epochs + 1):
         t0 = time.monotonic()
@@ -508,6 +533,10 @@ def fit_head(
             break
     score, best_weights, best_epoch, bias = best
     head.set_weights(best_weights)
+    shipped = build_head(steps, width, settings.hidden, settings.dropout)
+    for name in ("hidden", "logits"):
+        shipped.get_layer(name).set_weights(head.get_layer(name).get_weights())
+    head = shipped
     layer = head.get_layer("logits")
     kernel, offsets = layer.get_weights()
     offsets[LABELS.index("unknown")] += bias
