@@ -62,33 +62,6 @@ def scores_of(y: Labels, predicted: Labels) -> dict[str, Any]:
     }
 
 
-def speaker_balanced(y: Labels, predicted: Labels, speakers: Sequence[str]) -> dict[str, Any]:
-    """`scores_of` with every speaker weighted equally within a class: a class's recall is the mean of its
-    speakers' recalls, unknown accepted the mean of the speakers' shares (so one speaker with many clips
-    cannot carry a class). Balanced accuracy is the mean over the classes present."""
-    who = np.asarray(speakers)
-    recall: dict[str, float] = {}
-    for index, label in enumerate(LABELS):
-        members = y == index
-        if members.any():
-            recall[label] = float(
-                np.mean([np.mean(predicted[members & (who == s)] == index) for s in np.unique(who[members])])
-            )
-    unknown = y == UNKNOWN
-    accepted = (
-        float(np.mean([np.mean(predicted[unknown & (who == s)] != UNKNOWN) for s in np.unique(who[unknown])]))
-        if unknown.any()
-        else 0.0
-    )
-    return {
-        "clips": len(y),
-        "speakers": len(set(speakers)),
-        "balanced_accuracy": float(np.mean(list(recall.values()))) if recall else 0.0,
-        "per_class_recall": recall,
-        "unknown_accepted": accepted,
-    }
-
-
 def metrics(y: Labels, probs: Probabilities, thresholds: Sequence[float] = THRESHOLDS) -> dict[str, Any]:
     """`scores_of` at the plain decision rule, and again at each threshold."""
     result = scores_of(y, decide(probs))

@@ -212,16 +212,19 @@ def run(
         chosen = sets[name]
         assert chosen.mels is not None
         probs = np.stack([classifier.scores(m.astype(np.float32)) for m in chosen.mels]).astype(np.float32)
-        metrics[name] = split_metrics(chosen, probs, settings.threshold)
-        report.add(name, f"tflite {settings.quantization}", chosen.y, probs, chosen.sources)
+        result = report.add(
+            name, f"tflite {settings.quantization}", chosen.y, probs, chosen.sources, chosen.speakers
+        )
+        metrics[name] = {
+            "clips": result.metrics,
+            "speaker_balanced": {rule: people.to_dict() for rule, people in result.people.items()},
+        }
     sidecar["metrics"] = metrics
     sidecar["training"]["minutes"] = round((time.monotonic() - started) / 60, 1)
     write_sidecar(out, sidecar)
     folder = report_dir or out.parent / f"{out.stem}-report"
     report.history = history
     text = report.write(folder)
-    text += "\n" + speaker_balanced_markdown(metrics, settings.threshold)
-    (folder / "summary.md").write_text(text)
     print(text, flush=True)
     print(f"handd train: {out} in {sidecar['training']['minutes']} min", flush=True)
     return sidecar
@@ -448,25 +451,41 @@ def _class_weights(y: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
     return np.asarray(weights[y], np.float32)
 
 
+def balanced_with(
+    weights: npt.NDArray[np.float64], y: npt.NDArray[np.int64], predicted: npt.NDArray[np.int64]
+) -> tuple[float, float]:
+    """(speaker-balanced accuracy, speaker-balanced unknown accepted) from `evaluate.speaker_weights`: the
+    same figures as `evaluate.speaker_balanced` without its intervals, fast enough for a search."""
+    unknown = y == LABELS.index("unknown")
+    right = predicted == y
+    accuracy = float(np.sum(weights * right))
+    if not unknown.any():
+        return accuracy, 0.0
+    share = weights[unknown] / weights[unknown].sum()
+    return accuracy, float(np.sum(share * ~right[unknown]))
+
+
 def calibrated(
     probs: npt.NDArray[np.float32], chosen: EncodedSet, threshold: float, target: float
-) -> tuple[float, dict[str, Any]]:
+) -> tuple[float, dict[str, float]]:
     """The unknown-logit bias that keeps speaker-balanced unknown accepted at ``threshold`` at or below
     ``target`` with the best speaker-balanced accuracy (or the lowest unknown accepted), and its scores."""
     unknown = LABELS.index("unknown")
+    weights = evaluate.speaker_weights(chosen.y, chosen.speakers)
     log_probs = np.log(np.maximum(probs, 1e-9))
     best: tuple[bool, float, float] | None = None
-    chosen_bias: tuple[float, dict[str, Any]] = (0.0, {})
+    chosen_bias: tuple[float, dict[str, float]] = (0.0, {})
     for bias in np.arange(-2.0, 8.01, 0.25):
         shifted = log_probs.copy()
         shifted[:, unknown] += bias
         shifted = np.exp(shifted - shifted.max(axis=1, keepdims=True))
         shifted /= shifted.sum(axis=1, keepdims=True)
-        scores = evaluate.speaker_balanced(chosen.y, evaluate.decide(shifted, threshold), chosen.speakers)
-        reached = scores["unknown_accepted"] <= target
-        key = (reached, scores["balanced_accuracy"] if reached else -scores["unknown_accepted"], -abs(bias))
+        accuracy, accepted = balanced_with(weights, chosen.y, evaluate.decide(shifted, threshold))
+        reached = accepted <= target
+        key = (reached, accuracy if reached else -accepted, -abs(bias))
         if best is None or key > best:
-            best, chosen_bias = key, (float(bias), scores)
+            best = key
+            chosen_bias = (float(bias), {"balanced_accuracy": accuracy, "unknown_accepted": accepted})
     return chosen_bias
 
 
@@ -507,7 +526,10 @@ def fit_head(
         probs = head.predict(val_x, batch_size=512, verbose=0)
         train_probs = head.predict(x[:: max(1, len(x) // 4000)], batch_size=512, verbose=0)
         val_loss = float(np.mean(-np.log(np.maximum(probs[np.arange(len(val_set.y)), val_set.y], 1e-7))))
-        plain = evaluate.speaker_balanced(val_set.y, evaluate.decide(probs), val_set.speakers)
+        accuracy, accepted = balanced_with(
+            evaluate.speaker_weights(val_set.y, val_set.speakers), val_set.y, evaluate.decide(probs)
+        )
+        plain = {"balanced_accuracy": accuracy, "unknown_accepted": accepted}
         bias, scores = calibrated(probs, val_set, settings.threshold, settings.unknown_accepted_target)
         history["loss"].append(float(result.history["loss"][-1]))
         history["accuracy"].append(
@@ -550,43 +572,6 @@ def fit_head(
 
 
 # ------------------------------------------------------------------------------------------------ report
-
-
-def split_metrics(chosen: EncodedSet, probs: npt.NDArray[np.float32], threshold: float) -> dict[str, Any]:
-    """Speaker-balanced scores at the top label and at ``threshold``, overall and per source."""
-    result: dict[str, Any] = {}
-    sources = np.array(chosen.sources)
-    speakers = np.array(chosen.speakers)
-    for rule, t in (("top", 0.0), (f"at {threshold:g}", threshold)):
-        predicted = evaluate.decide(probs, t)
-        entry = evaluate.speaker_balanced(chosen.y, predicted, chosen.speakers)
-        entry["clip_accuracy"] = float(np.mean(predicted == chosen.y))
-        entry["by_source"] = {
-            source: evaluate.speaker_balanced(
-                chosen.y[sources == source], predicted[sources == source], list(speakers[sources == source])
-            )
-            for source in sorted(set(chosen.sources))
-        }
-        result[rule] = entry
-    return result
-
-
-def speaker_balanced_markdown(metrics: dict[str, Any], threshold: float) -> str:
-    lines = [
-        "Speaker-balanced (each speaker weighs the same within a class):",
-        "",
-        "| split | rule | source | speakers | clips | balanced acc | unknown accepted |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for split, by_rule in metrics.items():
-        for rule, entry in by_rule.items():
-            rows = [("all", entry), *entry["by_source"].items()]
-            for source, m in rows:
-                lines.append(
-                    f"| {split} | {rule} | {source} | {m['speakers']} | {m['clips']} | "
-                    f"{100 * m['balanced_accuracy']:.1f} % | {100 * m['unknown_accepted']:.1f} % |"
-                )
-    return "\n".join(lines) + "\n"
 
 
 def _sidecar(
