@@ -157,7 +157,8 @@ def test_handctl_drives_the_daemon_then_sigterm_relaxes_everything(
     assert status(path)["state"] == "stopped"  # still latched
 
     assert handctl(path, "arm").returncode == 0
-    assert status(path)["state"] == "armed"
+    armed = status(path)
+    assert armed["state"] == "armed"
 
     # garbage: every line answered with an error, nothing changes, the daemon carries on
     junk = (
@@ -172,7 +173,12 @@ def test_handctl_drives_the_daemon_then_sigterm_relaxes_everything(
     assert [r["error"] for r in too_long] == ["line_too_long"]
     _raw(path, b'{"op": "stop"')  # leaves mid-request: nothing is executed
     after = status(path)
-    assert after["state"] == "armed" and after["pose"] == [0.0] * 5
+    assert after["state"] == "armed"
+    # The looped demo recording goes on while armed: a word heard since arming may move the hand (the
+    # encoder model hears most of them); the junk above may not.
+    last = after.get("last_command") or {}
+    heard_since = last.get("audio_t", -1.0) >= armed.get("audio_t", 0.0)
+    assert after["pose"] == [0.0] * 5 or heard_since, (after, armed)
 
     sent = time.monotonic()
     process.send_signal(signal.SIGTERM)
