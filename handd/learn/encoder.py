@@ -375,9 +375,9 @@ def cosine(a: npt.NDArray[Any], b: npt.NDArray[Any]) -> float:
 
 def run_tflite(blob_or_path: bytes | Path, mels: Sequence[F32], output: str = "encoded") -> list[F32]:
     """The named output of a converted model for each log-mel, with LiteRT on one thread."""
-    from handd.listen.classifier import _interpreter_class
+    from handd.listen import runtime
 
-    interpreter_class = _interpreter_class()
+    interpreter_class = runtime.interpreter_module().Interpreter
     if isinstance(blob_or_path, bytes):
         interpreter = interpreter_class(model_content=blob_or_path, num_threads=1)
     else:
