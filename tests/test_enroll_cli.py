@@ -21,7 +21,10 @@ LABELS = ("zero", "one", "two", "three", "four", "five", "on", "off", "unknown")
 
 
 def run(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*HANDD, *args], capture_output=True, text=True, timeout=300, env=env())
+    # Enrollments here are made for, and used with, the model the daemon tests run (daemon_helpers.MODEL),
+    # not the default model: an enrollment is tied to one model.
+    model = ["--model", str(MODEL)] if args and args[0] in ("enroll", "classify") else []
+    return subprocess.run([*HANDD, *args, *model], capture_output=True, text=True, timeout=300, env=env())
 
 
 def test_labels_come_from_the_folder_else_the_file_name(tmp_path: Path) -> None:

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from handd.listen.classifier import DEFAULT_MODEL
+
 REPO = Path(__file__).resolve().parent.parent
 
 ASOUNDRC = """\
@@ -75,7 +77,8 @@ def test_selftest_runs_the_model_and_reads_the_microphone(tmp_path: Path) -> Non
     result = _handd(tmp_path, "selftest")
     assert result.returncode == 0, result.stdout + result.stderr
     lines = result.stdout.splitlines()
-    assert any(line.startswith("selftest: model: ok kws.tflite on ") for line in lines), lines
+    shipped = DEFAULT_MODEL.name  # the default model (whisper.tflite) unless the config names another
+    assert any(line.startswith(f"selftest: model: ok {shipped} on ") for line in lines), lines
     assert any(line.startswith("selftest: audio: ok usb_mic_test") for line in lines), lines
     assert "selftest: all passed" in lines
 

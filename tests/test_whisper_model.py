@@ -57,8 +57,9 @@ def test_the_embedding_is_the_pooled_encoder_output(model: Classifier) -> None:
     embedding = model.embed(window)
     assert embedding.shape == (model.sidecar["embedding"]["size"],) == (768,)
     assert np.all(embedding[384:] >= embedding[:384] - 1e-4)  # max over time >= mean over time
-    model.classify(window)
-    np.testing.assert_allclose(model.last_embedding, embedding, atol=1e-5)
+    prediction = model.classify(window)
+    assert prediction.embedding is not None
+    np.testing.assert_allclose(prediction.embedding, embedding, atol=1e-5)
 
 
 @needs_model
