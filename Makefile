@@ -9,7 +9,7 @@ RUNTIME_STAMP := $(VENV)/.setup-runtime
 STAMP := $(VENV)/.setup-done
 BENCH_STAMP := $(VENV)/.bench-done
 
-.PHONY: setup demo test lint check format bench report model install uninstall clean faults soak
+.PHONY: setup demo test test-aarch64 lint check format bench report model install uninstall clean faults soak
 
 setup: $(STAMP)
 
@@ -30,6 +30,12 @@ demo: $(RUNTIME_STAMP)
 
 test: $(STAMP)
 	$(BIN)/pytest -q
+
+# handd on arm64 (emulated Debian 12 root, cached outside the repository; as root): scripts/test-aarch64.sh.
+# AARCH64=smoke: install + classify + a short replay only. Times in README.md, "aarch64".
+AARCH64 ?= full
+test-aarch64: $(STAMP)
+	bash scripts/test-aarch64.sh $(AARCH64)
 
 lint: $(STAMP)
 	$(BIN)/ruff format --check handd tests bench scripts

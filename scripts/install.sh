@@ -339,7 +339,7 @@ check_i2c_node() {
         return
     fi
     if [ ! -e "$node" ]; then
-        say "warning: $node does not exist yet: sudo modprobe i2c-dev; buses here: $(ls /dev/i2c-* 2>/dev/null | tr '\n' ' ' || true)(pins 3/5: Orin 7, Xavier 8; docs/INSTALL.md step 2)"
+        say "warning: $node does not exist yet: sudo modprobe i2c-dev; buses here: $(ls /dev/i2c-* 2>/dev/null | tr '\n' ' ' | grep . || echo 'none ')(pins 3/5: Orin 7, Xavier 8; docs/INSTALL.md step 2)"
         return
     fi
     group="$(stat -c %G "$node")"
