@@ -175,12 +175,12 @@ FLOOD_S = 3.0
 
 
 def _flood(path: Path, seconds: float) -> int:
-    """One client, requests pipelined 50 at a time for ``seconds``: overrides that keep the thumb driven
+    """One client, requests pipelined 50 at a time for ``seconds``: overrides that keep thumb and index driven
     (each one a control_request, a gesture and a control record before the fix). Returns the replies."""
     client = _connect(path)
     reader = client.makefile("rb")
     batch = b"".join(
-        json.dumps({"op": "override", "pose": "zero" if i % 2 else "one"}).encode() + b"\n" for i in range(50)
+        json.dumps({"op": "override", "pose": [1, 1, 1, 0, i % 2]}).encode() + b"\n" for i in range(50)
     )
     replies = 0
     deadline = time.monotonic() + seconds
