@@ -1,7 +1,7 @@
 """handd's benchmarks: `python -m bench.run` (``make bench``) and `python -m bench.report` (``make report``).
 
     common.py        machine description, the labelled clips (speaker-disjoint test split), metrics, tables
-    stages.py        per-stage micro-benchmarks per 1 s window (resample, feature, quantize, invoke, decision)
+    stages.py        per-stage cost per window of each model's length (resample, feature, invoke, decision)
     peers.py         handd, PocketSphinx 5 (keyword spotting, grammar) and Whisper tiny.en on the same clips
     daemon_bench.py  the whole daemon (`handd replay`) on a 10-minute recording, and `handd eval stream`
     report.py        bench/results/REPORT.md with the tables and the plots

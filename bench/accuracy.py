@@ -64,7 +64,7 @@ def run(
             rows.append(
                 {
                     "model": variant.name,
-                    "path": str(variant.path),
+                    "path": common.shown(variant.path),
                     "precision": variant.precision,
                     "rule": rule,
                     "accuracy": common.score(truth, labels, speakers, sources),

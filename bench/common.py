@@ -123,6 +123,12 @@ class BenchClip:
     speaker: str
 
 
+def shown(path: str | Path) -> str:
+    """``path`` as results and reports name it: relative to the repository (``models/kws.tflite``,
+    ``../shared/data/speech``), never a machine's absolute path."""
+    return os.path.relpath(Path(path).resolve(), REPO)
+
+
 def load_clips(root: Path, split: str) -> tuple[list[BenchClip], dict[str, Any]]:
     """The clips of ``split`` (``all``, ``train``, ``val``, ``test``) under ``root``, and their summary."""
     from handd.learn import data
@@ -136,7 +142,7 @@ def load_clips(root: Path, split: str) -> tuple[list[BenchClip], dict[str, Any]]
 def describe_data(root: Path, split: str, clips: Sequence[BenchClip], note: str = "") -> dict[str, Any]:
     manifest = Path(root) / "manifest.csv"
     info: dict[str, Any] = {
-        "folder": str(root),
+        "folder": shown(root),
         "split": split,
         "clips": len(clips),
         "speakers": len({c.speaker for c in clips}),

@@ -2,9 +2,11 @@
 
 Systems (each mapped to handd's nine labels; anything that is not exactly one command word is ``unknown``):
 
-- ``handd-kws``, ``handd-paper``: the int8 TFLite models (``models/kws.tflite``, ``models/paper.tflite``) on
-  the clip's loudest second, as `handd classify` does it. Two rows each: the top label (``classify``) and what
-  the daemon's decision stage (`handd.listen.decision.Decider`, default settings) accepts.
+- ``handd-whisper``, ``handd-kws``, ``handd-paper``: the shipped TFLite models (``models/whisper.tflite``,
+  the default, float32; ``models/kws.tflite``, ``models/paper.tflite``, int8) on the clip's loudest window
+  of the model's length (1.5 s, 1 s, 1 s), as `handd classify` does it. Two rows each: the top label
+  (``classify``) and what the daemon's decision stage (`handd.listen.decision.Decider`, default
+  settings) accepts.
 - ``pocketsphinx-kws``: CMU PocketSphinx 5 with its bundled en-us model in keyword-spotting mode, a keyphrase
   list of the eight words with one detection threshold (chosen on the validation speakers unless ``--quick``).
 - ``pocketsphinx-jsgf``: PocketSphinx with a JSGF grammar of the eight words; the garbage alternative is the
@@ -43,6 +45,7 @@ from bench.common import COMMANDS, BenchClip
 
 Samples = npt.NDArray[np.float64]
 SYSTEMS: tuple[str, ...] = (
+    "handd-whisper",
     "handd-kws",
     "handd-paper",
     "pocketsphinx-kws",
@@ -327,7 +330,7 @@ def summarize(raw: dict[str, Any], name: str, label_key: str = "predicted") -> d
     return {
         "name": name,
         "system": raw["system"],
-        "options": raw["options"],
+        "options": {k: common.shown(v) if k == "model" else v for k, v in raw["options"].items()},
         "accuracy": common.score(
             [row["label"] for row in rows],
             [row[label_key] for row in rows],
@@ -431,9 +434,18 @@ def run(
     return result
 
 
+def default_system() -> str:
+    """``handd-<name>`` of the model the daemon loads by default (`handd.config`'s ``model.path``)."""
+    from handd.config import Config
+
+    return f"handd-{Path(Config().model.path).stem}"
+
+
 def _relative(rows: Sequence[dict[str, Any]], data_info: dict[str, Any]) -> list[dict[str, Any]]:
     """Per-clip rows with paths relative to the data folder (the folder is in ``data``)."""
-    folder = Path(data_info["folder"])
+    folder = (
+        common.REPO / data_info["folder"]
+    ).resolve()  # the data line names it relative to the repository
     out = []
     for row in rows:
         path = Path(row["path"])
@@ -444,8 +456,8 @@ def _relative(rows: Sequence[dict[str, Any]], data_info: dict[str, Any]) -> list
 
 
 def ratios(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """handd's shipped model (both rules) against each peer: CPU (peer / handd), accuracy (handd - peer)."""
-    ours_rows = [r for r in rows if r["system"] == "handd-kws"]
+    """handd's default model (both rules) against each peer: CPU (peer / handd), accuracy (handd - peer)."""
+    ours_rows = [r for r in rows if r["system"] == default_system()]
     ours_rows = ours_rows or [r for r in rows if r["system"].startswith("handd-")][:2]
     out = []
     for ours, row in ((o, r) for o in ours_rows for r in rows):

@@ -107,9 +107,10 @@ def plot_latency(results: dict[str, dict[str, Any]], path: Path) -> bool:
             ax.boxplot(data, whis=(1, 99), showfliers=False)
             ax.set_xticks(range(1, len(names) + 1), names, fontsize=7)
         ax.set_yscale("log")
-        ax.set_ylabel("ms per 1 s window (log scale)")
+        ax.set_ylabel("ms per window (log scale)")
         ax.set_title(
-            "Whole chain per 1 s window, 1 thread (resample 48->16 kHz, feature, invoke, decision);\n"
+            "Whole chain per window (each model's length), 1 thread (resample 48->16 kHz, feature, invoke, "
+            "decision);\n"
             "box: quartiles and median, whiskers: p1-p99",
             fontsize=8,
         )
@@ -226,10 +227,13 @@ def headline(results: dict[str, dict[str, Any]]) -> list[str]:
                     r for r in s["rows"] if r["model"] == row["model"] and r["threads"] == 1 and r["xnnpack"]
                 )
                 off_fi, on_fi = row["stages"]["feature+inference"], on["stages"]["feature+inference"]
+                cpu = on["stages"].get("feature+inference cpu")
                 lines.append(
-                    f"- {row['model']}, 1 thread: feature + inference per 1 s window, median / p99: "
+                    f"- {row['model']}, 1 thread: feature + inference per "
+                    f"{row.get('window_s', 1.0):g} s window, median / p99: "
                     f"{off_fi['median_ms']:.3f} / {off_fi['p99_ms']:.3f} ms with XNNPACK off, "
-                    f"{on_fi['median_ms']:.3f} / {on_fi['p99_ms']:.3f} ms on."
+                    f"{on_fi['median_ms']:.3f} / {on_fi['p99_ms']:.3f} ms on"
+                    + (f" ({cpu['median_ms']:.3f} ms of CPU, median, XNNPACK on)." if cpu else ".")
                 )
         blas = {
             (b["feature_kind"], b["openblas_threads"]): b["feature"]
@@ -299,7 +303,7 @@ def build(folder: Path = common.RESULTS, models: Path = common.MODELS) -> Path:
     if "accuracy" in results:
         page += ["## handd's models on every clip", "", accuracy.markdown(results["accuracy"])]
     if "stages" in results:
-        page += ["## Per-stage cost per 1 s window", "", stages.markdown(results["stages"])]
+        page += ["## Per-stage cost per window", "", stages.markdown(results["stages"])]
     if "daemon" in results:
         page += ["## The whole daemon", "", daemon_bench.markdown(results["daemon"])]
     figures = [

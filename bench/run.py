@@ -1,8 +1,9 @@
 """`python -m bench.run` (``make bench``): every benchmark, tables on stdout, results in ``bench/results/``.
 
-Parts, in order (``--only`` picks some): ``stages`` (per-stage cost per 1 s window), ``accuracy`` (handd's
-models on every clip of the split), ``peers`` (handd, PocketSphinx and Whisper on a stratified sample of the
-same clips), ``daemon`` (`handd eval stream` and `handd replay` on its 10-minute stream). Then the report.
+Parts, in order (``--only`` picks some): ``stages`` (per-stage cost per window of each model's length),
+``accuracy`` (handd's models on every clip of the split), ``peers`` (handd, PocketSphinx and Whisper on a
+stratified sample of the same clips), ``daemon`` (`handd eval stream` and `handd replay` on its 10-minute
+stream). Then the report.
 
 Data: by default the speaker-disjoint test speakers of ``../shared/data/speech`` (`handd.learn.data`'s
 split; the PocketSphinx thresholds are chosen on its validation speakers); ``--data DIR`` takes any folder in
@@ -88,7 +89,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if "stages" in parts:
         section(
-            "Per-stage cost per 1 s window",
+            "Per-stage cost per window",
             stages.markdown(
                 stages.run(clips, info, repetitions, models=args.models, export_floats=not quick, out=out)
             ),

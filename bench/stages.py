@@ -1,19 +1,25 @@
-"""Per-stage micro-benchmarks: what one 1 s window costs, stage by stage, per model and runtime setting.
+"""Per-stage micro-benchmarks: what one window costs, stage by stage, per model and runtime setting.
+
+Each model gets windows of the length its sidecar asks for (1 s for kws and paper, 1.5 s for whisper).
 
 Stages, timed with ``time.perf_counter`` around each call, for every window:
 
-- ``resample``: 1 s of 48 kHz audio to 16 kHz (`handd.listen.features.resample`, a 48 kHz device's cost);
+- ``resample``: one window of 48 kHz audio to 16 kHz (`handd.listen.features.resample`: a 48 kHz
+  device's cost);
 - ``feature``: `handd.listen.features.compute` with the model's feature parameters;
 - ``quantize``, ``invoke``, ``dequantize``: `handd.listen.classifier.Classifier.scores` and its ``timings``;
 - ``decision``: `handd.listen.decision.Decider.step` on the scores;
-- ``feature+inference``: feature through dequantize (the model's <= 1 ms budget at 16 kHz input);
+- ``feature+inference``: feature through dequantize (the recognizer's cost per utterance at 16 kHz input);
+- ``feature+inference cpu``: the same span in process CPU time (``time.process_time``: all the process's
+  threads), the figure a loaded machine does not inflate by preempting the bench;
 - ``chain``: resample through decision, one timer around all of it.
 
-Configurations: each model (``models/kws.tflite``, ``models/paper.tflite`` and a float export of each when it
-exists) x 1 and 2 interpreter threads x XNNPACK on and off. Each configuration is timed in a block of
-consecutive windows (interleaving them window by window would let a 2-thread interpreter's spinning worker
-threads slow the next configuration down), in two rounds, the second in reverse order, so that a change in
-the machine's load during the run hits them alike.
+Configurations: each model (``models/whisper.tflite``, float32; ``models/kws.tflite`` and
+``models/paper.tflite``, int8, and a float export of each int8 one when it exists) x 1 and 2 interpreter
+threads x XNNPACK on and off. Each configuration is timed in a block of consecutive windows (interleaving
+them window by window would let a 2-thread interpreter's spinning worker threads slow the next
+configuration down), in two rounds, the second in reverse order, so that a change in the machine's load
+during the run hits them alike.
 """
 
 from __future__ import annotations
@@ -44,9 +50,10 @@ STAGES: tuple[str, ...] = (
     "dequantize",
     "decision",
     "feature+inference",
+    "feature+inference cpu",
     "chain",
 )
-MODEL_NAMES: tuple[str, ...] = ("kws", "paper")
+MODEL_NAMES: tuple[str, ...] = ("whisper", "kws", "paper")
 FLOAT_SUFFIXES: tuple[str, ...] = ("_float", "-float", ".float", "_f32")
 
 
@@ -62,19 +69,22 @@ class Variant:
 def variants(
     models: Path = common.MODELS, names: Sequence[str] = MODEL_NAMES, export_floats: bool = False
 ) -> tuple[list[Variant], list[str]]:
-    """The int8 and float models under ``models``, and notes on the ones that are missing.
+    """The models under ``models`` (precision from the sidecar), and notes on the ones that are missing.
 
-    A float model is a ``<name>_float.tflite`` beside the int8 one, or (``export_floats``) one converted here
-    from the Keras model `handd train` saved (``cache/keras/<name>-<arch>-seed<seed>.keras``), kept in
-    ``cache/bench-float/`` and reused while the int8 model and the Keras file are unchanged.
+    For an int8 model, a float one is a ``<name>_float.tflite`` beside it, or (``export_floats``) one
+    converted here from the Keras model `handd train` saved
+    (``cache/keras/<name>-<arch>-seed<seed>.keras``), kept in ``cache/bench-float/`` and reused while
+    the int8 model and the Keras file are unchanged.
     """
     found, notes = [], []
     for name in names:
         path = models / f"{name}.tflite"
-        if path.is_file():
-            found.append(Variant(name, path, "int8"))
-        else:
-            notes.append(f"{name}: {path} does not exist")
+        if not path.is_file():
+            notes.append(f"{name}: {common.shown(path)} does not exist")
+            continue
+        precision = _precision(path)
+        found.append(Variant(name, path, precision))
+        if precision != "int8":
             continue
         floats = [models / f"{name}{suffix}.tflite" for suffix in FLOAT_SUFFIXES]
         existing = [p for p in floats if p.is_file()]
@@ -88,6 +98,17 @@ def variants(
         else:
             notes.append(f"{name} float: n/a ({why})")
     return found, notes
+
+
+def _precision(path: Path) -> str:
+    """``int8`` or ``float32``: the model input's type, from its sidecar (``int8`` when it does not say)."""
+    from handd.listen.classifier import sidecar_path
+
+    try:
+        dtype = json.loads(sidecar_path(path).read_text())["input"]["quantization"]["dtype"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return "int8"
+    return "int8" if dtype == "int8" else str(dtype)
 
 
 FLOAT_CACHE = common.REPO / "cache" / "bench-float"
@@ -152,15 +173,20 @@ def _float_export_worker(keras_path: Path, out: Path) -> None:
     partial.replace(out)
 
 
-def windows_from(clips: Sequence[BenchClip], count: int, seed: int = 0) -> list[npt.NDArray[np.float64]]:
-    """``count`` 1 s windows (16 kHz, int16 units) of real speech, or seeded noise bursts without clips."""
+def windows_from(
+    clips: Sequence[BenchClip], count: int, seed: int = 0, samples: int = 16000
+) -> list[npt.NDArray[np.float64]]:
+    """``count`` windows of ``samples`` (16 kHz, int16 units) of real speech, or seeded noise without clips.
+
+    Each clip's loudest window of that length (a shorter clip zero-padded), as `handd classify` takes it.
+    """
     from handd.listen import wavfile
 
     rng = np.random.default_rng(seed)
     if not clips:
-        return [rng.normal(0, 3000, 16000) for _ in range(count)]
+        return [rng.normal(0, 3000, samples) for _ in range(count)]
     order = rng.permutation(len(clips))[:count]
-    return [wavfile.one_second(wavfile.read(clips[int(i)].path)) for i in order]
+    return [wavfile.one_second(wavfile.read(clips[int(i)].path), samples) for i in order]
 
 
 def _load(variant: Variant, threads: int, xnnpack: bool) -> Any:
@@ -185,16 +211,22 @@ def run(
     from handd.listen.decision import Decider
 
     found, notes = variants(models, export_floats=export_floats)
-    windows16 = windows_from(clips, min(64, max(1, repetitions)))
-    windows48 = [features.resample(w, 16000, 48000) for w in windows16]
+    count = min(64, max(1, repetitions))
+    windows48: dict[int, list[npt.NDArray[np.float64]]] = {}  # by window length at 16 kHz
     configs = []
     for variant in found:
         for n in threads:
             for xnnpack in (False, True):
                 try:
-                    configs.append((variant, n, xnnpack, _load(variant, n, xnnpack)))
+                    classifier = _load(variant, n, xnnpack)
                 except Exception as error:  # a model that does not load is a result, not a crash of the bench
                     notes.append(f"{variant.name} threads {n} xnnpack {xnnpack}: {error}")
+                    continue
+                configs.append((variant, n, xnnpack, classifier))
+                length = classifier.window_samples
+                if length not in windows48:
+                    windows16 = windows_from(clips, count, samples=length)
+                    windows48[length] = [features.resample(w, 16000, 48000) for w in windows16]
     log(f"stages: {len(configs)} configurations x {repetitions} windows")
     decision = Config().decision
     samples: list[dict[str, list[float]]] = [{s: [] for s in STAGES} for _ in configs]
@@ -206,15 +238,18 @@ def run(
     now = 0.0
     for k, count in order:
         classifier = configs[k][3]
+        inputs = windows48[classifier.window_samples]
         for i in range(warmup + count):
-            x48 = windows48[i % len(windows48)]
+            x48 = inputs[i % len(inputs)]
             now += 1.0
             t0 = time.perf_counter()
             x16 = features.resample(x48, 48000)
             t1 = time.perf_counter()
+            cpu1 = time.process_time()
             feature = features.compute(x16, classifier.params)
             t2 = time.perf_counter()
             probs = classifier.scores(feature)
+            cpu2 = time.process_time()
             scores = {label: float(p) for label, p in zip(classifier.labels, probs, strict=True)}
             t3 = time.perf_counter()
             deciders[k].step(scores, now)
@@ -230,15 +265,17 @@ def run(
             s["dequantize"].append(timing.dequantize_s)
             s["decision"].append(t4 - t3)
             s["feature+inference"].append(t2 - t1 + timing.quantize_s + timing.invoke_s + timing.dequantize_s)
+            s["feature+inference cpu"].append(cpu2 - cpu1)
             s["chain"].append(t4 - t0)
     rows = []
     for (variant, n, xnnpack, classifier), s in zip(configs, samples, strict=True):
         rows.append(
             {
                 "model": variant.name,
-                "path": str(variant.path),
+                "path": common.shown(variant.path),
                 "precision": variant.precision,
                 "feature_kind": classifier.params.kind,
+                "window_s": round(classifier.window_samples / 16000, 3),
                 "threads": n,
                 "xnnpack": xnnpack,
                 "stages": {stage: common.summarize_ms(values) for stage, values in s.items()},
@@ -249,7 +286,7 @@ def run(
     result = {
         "machine": common.machine(),
         "data": data_info,
-        "windows": len(windows16),
+        "windows": count,
         "repetitions": repetitions,
         "rows": rows,
         "xnnpack_choice": choose_xnnpack(rows),
@@ -298,8 +335,8 @@ def blas_threads_effect(kinds: Sequence[str], repetitions: int) -> list[dict[str
 def _feature_worker(kind: str, repetitions: int) -> dict[str, float]:
     from handd.listen import features
 
-    # The shipped models' features: the paper's spectrogram, kws's floor-relative logmel.
-    params = features.PAPER if kind == "spectrogram" else features.LOGMEL_FLOOR
+    # The shipped models' features: the paper's spectrogram, kws's floor-relative logmel, Whisper's log-mel.
+    params = {"spectrogram": features.PAPER, "whisper": features.WHISPER}.get(kind, features.LOGMEL_FLOOR)
     rng = np.random.default_rng(0)
     windows = [rng.normal(0, 3000, params.window_samples) for _ in range(16)]
     timings = []
@@ -344,7 +381,8 @@ def choose_xnnpack(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
 def markdown(result: dict[str, Any]) -> str:
     lines = [
         f"Machine: {common.machine_line(result['machine'])}.",
-        f"Data: {result['windows']} one-second windows of {common.data_line(result['data'])}, "
+        f"Data: {result['windows']} windows of each model's length ({_lengths(result['rows'])}) of "
+        f"{common.data_line(result['data'])}, "
         f"each configuration timed on {result['repetitions']} windows (after 20 warm-up); median / p99, ms; "
         f"numpy's OpenBLAS threads: {result.get('openblas_threads', 'default')} (as the daemon runs).",
         "",
@@ -352,7 +390,12 @@ def markdown(result: dict[str, Any]) -> str:
     headers = ["model", "threads", "XNNPACK", *STAGES]
     table = []
     for row in result["rows"]:
-        cells = [f"{row['stages'][s]['median_ms']:.3f} / {row['stages'][s]['p99_ms']:.3f}" for s in STAGES]
+        cells = [
+            f"{row['stages'][s]['median_ms']:.3f} / {row['stages'][s]['p99_ms']:.3f}"
+            if s in row["stages"]
+            else "-"
+            for s in STAGES
+        ]
         table.append([row["model"], row["threads"], "on" if row["xnnpack"] else "off", *cells])
     lines.append(common.md_table(headers, table))
     if result["xnnpack_choice"]:
@@ -401,13 +444,19 @@ def markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _lengths(rows: Sequence[dict[str, Any]]) -> str:
+    """``whisper 1.5 s, kws 1 s, ...``: each model's window, as the table's rows have it."""
+    seen = {row["model"]: row.get("window_s", 1.0) for row in rows}
+    return ", ".join(f"{model} {window:g} s" for model, window in seen.items()) or "none"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m bench.stages", description="(internal) one feature's timing"
     )
     sub = parser.add_subparsers(dest="command", required=True)
     worker = sub.add_parser("feature-worker")
-    worker.add_argument("kind", choices=("spectrogram", "logmel"))
+    worker.add_argument("kind", choices=("spectrogram", "logmel", "whisper"))
     worker.add_argument("repetitions", type=int)
     export = sub.add_parser("float-export")
     export.add_argument("keras", type=Path)

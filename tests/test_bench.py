@@ -195,11 +195,16 @@ def test_quick_bench_writes_well_formed_results(tiny: Path, tmp_path: Path) -> N
     staged = json.loads((out / "stages.json").read_text())
     assert {"machine", "data", "rows", "xnnpack_choice", "notes"} <= set(staged)
     assert staged["data"]["clips"] == 2 * len(LABELS) and staged["data"]["split"] == "all"
-    kws_rows = [r for r in staged["rows"] if r["model"] == "kws"]
-    assert {(r["threads"], r["xnnpack"]) for r in kws_rows} == {(1, False), (1, True), (2, False), (2, True)}
-    for row in kws_rows:
-        assert set(row["stages"]) == set(stages.STAGES)
-        assert all(s["n"] == 3 and s["median_ms"] >= 0 for s in row["stages"].values())
+    configurations = {(1, False), (1, True), (2, False), (2, True)}
+    for model, window_s, precision in (("whisper", 1.5, "float32"), ("kws", 1.0, "int8")):
+        rows = [r for r in staged["rows"] if r["model"] == model]
+        assert {(r["threads"], r["xnnpack"]) for r in rows} == configurations, model
+        for row in rows:
+            assert (row["window_s"], row["precision"]) == (window_s, precision)
+            assert row["path"] == f"models/{model}.tflite", "named relative to the repository"
+            assert set(row["stages"]) == set(stages.STAGES)
+            assert all(s["n"] == 3 and s["median_ms"] >= 0 for s in row["stages"].values())
+            assert row["stages"]["feature+inference cpu"]["median_ms"] > 0
 
     scored = json.loads((out / "accuracy.json").read_text())
     assert {r["rule"] for r in scored["rows"]} == {"classify: top label", "daemon decision"}
@@ -209,7 +214,7 @@ def test_quick_bench_writes_well_formed_results(tiny: Path, tmp_path: Path) -> N
 
     side = json.loads((out / "peers.json").read_text())
     names = [s["name"] for s in side["systems"]]
-    assert "handd-kws (daemon decision)" in names
+    assert "handd-whisper (daemon decision)" in names and "handd-kws (daemon decision)" in names
     for system in ("pocketsphinx-kws", "pocketsphinx-jsgf", "whisper-tiny.en"):
         assert (system in names) != (system in side["skipped"])
     for row in side["systems"]:
@@ -220,11 +225,13 @@ def test_quick_bench_writes_well_formed_results(tiny: Path, tmp_path: Path) -> N
     peers_run = sum(not s["system"].startswith("handd-") for s in side["systems"])
     assert len(side["ratios"]) == 2 * peers_run  # the shipped model's two decision rules against each peer
     if peers_run:  # without the bench extra (pocketsphinx, faster-whisper) no peer runs and none is compared
-        assert {r["handd"] for r in side["ratios"]} == {
-            "handd-kws (classify: top label)",
-            "handd-kws (daemon decision)",
+        assert {r["handd"] for r in side["ratios"]} == {  # the daemon's default model
+            "handd-whisper (classify: top label)",
+            "handd-whisper (daemon decision)",
         }
 
+    for name in ("stages.json", "accuracy.json", "peers.json"):
+        assert str(common.REPO) not in (out / name).read_text(), f"{name} names a machine's absolute path"
     page = (out / "REPORT.md").read_text()
     assert "| model | threads | XNNPACK | resample |" in page
     assert "| system | clips | speaker-balanced acc (95 % interval) |" in page
