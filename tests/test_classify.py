@@ -171,3 +171,24 @@ def test_classify_names_a_refused_model(model_copy: Path) -> None:
     result = _classify(GOOD[0], model=model_copy)
     assert result.returncode != 0
     assert str(model_copy) in result.stderr and not result.stdout
+
+
+def test_stderr_carries_no_runtime_chatter_but_keeps_real_messages() -> None:
+    # LiteRT prints "INFO: Created TensorFlow Lite XNNPACK delegate for CPU." on fd 2 at the first XNNPACK
+    # interpreter of a process; other writes to fd 2 while a model loads must still get through.
+    script = (
+        "import os\n"
+        "from handd.listen import classifier\n"
+        "with classifier._runtime_chatter_dropped():\n"
+        "    os.write(2, b'a real message\\n')\n"
+        f"classifier.Classifier.load({str(KWS)!r}, threads=1, xnnpack=True)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stderr == "a real message\n"
+    raw = (
+        "from handd.listen import runtime\n"
+        f"runtime.interpreter_module().Interpreter(model_path={str(KWS)!r}).allocate_tensors()\n"
+    )
+    unfiltered = subprocess.run([sys.executable, "-c", raw], capture_output=True, text=True, timeout=60)
+    assert "XNNPACK delegate" in unfiltered.stderr, "the chatter this filters is what LiteRT really prints"

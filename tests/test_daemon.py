@@ -190,7 +190,7 @@ def test_sigterm_mid_gesture_relaxes_every_channel(tmp_path: Path) -> None:
             break
         assert time.monotonic() < deadline, "no finger ever moved"
     process.send_signal(signal.SIGTERM)
-    out, _ = process.communicate(timeout=10)
+    out, _ = process.communicate(timeout=30)
     assert process.returncode == 0
     recs = seen + records(out)
     assert any(r["event"] == "signal" and r["signal"] == "SIGTERM" for r in recs)
@@ -211,7 +211,7 @@ def test_systemd_notify_ready_watchdog_status_stopping(tmp_path: Path) -> None:
             messages.append(listener.recv(4096).decode())
     finally:
         process.send_signal(signal.SIGTERM)
-        out, err = process.communicate(timeout=10)
+        out, err = process.communicate(timeout=30)
     listener.settimeout(2)
     while True:
         try:

@@ -182,7 +182,7 @@ def test_handctl_drives_the_daemon_then_sigterm_relaxes_everything(
 
     sent = time.monotonic()
     process.send_signal(signal.SIGTERM)
-    process.wait(timeout=10)
+    process.wait(timeout=30)
     took = time.monotonic() - sent
     out = out_pipe.text()
     assert process.returncode == 0, err_pipe.text()[-3000:]

@@ -16,11 +16,16 @@ feeds the softmax (the pooled features), read with LiteRT's ``experimental_prese
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
+import os
+import sys
+import tempfile
 import time
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -76,6 +81,37 @@ class Timings:
     dequantize_s: float = 0.0
 
 
+# LiteRT's C++ logger writes this on every interpreter with XNNPACK, straight to file descriptor 2, with no
+# Python switch to turn it off: it would be a stray line in every `handd classify` and in the daemon's log.
+_RUNTIME_CHATTER = ("INFO: Created TensorFlow Lite XNNPACK delegate for CPU.",)
+
+
+@contextlib.contextmanager
+def _runtime_chatter_dropped() -> Iterator[None]:
+    """Run the block with file descriptor 2 captured; pass on every line but LiteRT's known INFO chatter."""
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no stderr to speak of: nothing to keep clean
+        yield
+        return
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            captured.seek(0)
+            kept = [
+                line
+                for line in captured.read().decode(errors="replace").splitlines(keepends=True)
+                if line.strip() not in _RUNTIME_CHATTER
+            ]
+            if kept:
+                os.write(2, "".join(kept).encode())
+
+
 def make_interpreter(
     model_path: Path, threads: int = 1, xnnpack: bool = True, preserve_all_tensors: bool = False
 ) -> Any:
@@ -92,8 +128,9 @@ def make_interpreter(
             # LiteRT warns that keeping every tensor is "for debugging": it is how a single-output model's
             # embedding is read, at the cost of a few kB of activations for the models handd ships.
             warnings.filterwarnings("ignore", message=".*experimental_preserve_all_tensors.*")
-            interpreter = interpreter_class(**kwargs)
-        interpreter.allocate_tensors()
+            with _runtime_chatter_dropped():
+                interpreter = interpreter_class(**kwargs)
+                interpreter.allocate_tensors()
     except (ValueError, RuntimeError) as error:
         raise ModelError(str(model_path), f"not a usable TFLite model ({error})") from error
     return interpreter
