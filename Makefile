@@ -66,13 +66,18 @@ bench: $(BENCH_STAMP)
 report: $(BENCH_STAMP)
 	$(BIN)/python -m bench.report
 
-# Retrains the shipped models from ../shared/data/speech (or DATA=...) and writes models/*.tflite + .json.
+# Retrains the shipped models from ../shared/data/speech (or DATA=...) and writes models/*.tflite + .json,
+# then the enrollment calibration banks of the models enrollment runs on (tied to each model's sha256).
 DATA ?= ../shared/data/speech
 model: $(STAMP)
 	@start=$$(date +%s); \
 	$(BIN)/handd train $(DATA) --arch whisper --out models/whisper.tflite && \
 	$(BIN)/handd train $(DATA) --arch paper --out models/paper.tflite && \
 	$(BIN)/handd train $(DATA) --arch kws --out models/kws.tflite && \
+	for m in whisper kws; do \
+		$(BIN)/handd eval enroll $(DATA) --model models/$$m.tflite --voice model --voice ge2e \
+			--write-bank models/$$m.bank.npz --out runs/enroll-$$m || exit 1; \
+	done && \
 	echo "make model: all three models rebuilt in $$(( ($$(date +%s) - start) / 60 )) min"
 
 install:

@@ -84,7 +84,8 @@ decision:
   # the wearer's enrollment (`handctl enroll` writes it here, in the unit's StateDirectory); a missing file
   # is no enrollment, a corrupt one or one made for another model is refused and the general model runs
   enrollment: /var/lib/handd/enrollment.json
-  # accept commands only in the enrolled wearer's voice (`handctl owner-only on|off` switches it live)
+  # accept commands only in the enrolled wearer's voice (`handctl owner-only on|off` switches it live);
+  # without a usable voice profile (no enrollment, a refused one) every command is rejected: fail closed
   owner_only: false
 
 enroll:

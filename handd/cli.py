@@ -136,6 +136,13 @@ def _parser() -> argparse.ArgumentParser:
         help="speaker encoders to measure (repeatable; ge2e needs resemblyzer and torch)",
     )
     enroll_eval.add_argument("--reps", type=int, default=3, help="draws of the enrollment takes")
+    enroll_eval.add_argument(
+        "--lever",
+        action="append",
+        default=None,
+        choices=("shipped", "prototypes", "no-false-target", "false-0.5", "gate-0.4", "near-other"),
+        help="also measure these enrollment options (repeatable; handd.learn.enroll_eval.LEVERS)",
+    )
     enroll_eval.add_argument("--cache", type=Path, default=Path("cache"))
     enroll_eval.add_argument(
         "--write-bank",
@@ -334,7 +341,14 @@ def _eval_enroll(args: argparse.Namespace) -> int:
 
     encoders = tuple(dict.fromkeys(args.voice or ("model",)))
     return enroll_eval.main(
-        args.folder, args.model, args.out, encoders, args.reps, args.cache, args.write_bank
+        args.folder,
+        args.model,
+        args.out,
+        encoders,
+        args.reps,
+        args.cache,
+        args.write_bank,
+        levers=tuple(args.lever or ()),
     )
 
 

@@ -262,6 +262,17 @@ class Pipeline:
         else:
             hand.counters["rejected"] += 1
             record.update(word=None, rejected=outcome.reason)
+            if outcome.reason == "no_voice_profile":
+                record["heard_word"] = outcome.word
+                self.emit(
+                    {
+                        "event": "owner_unverified",
+                        "word": outcome.word,
+                        "confidence": round(outcome.confidence, 4),
+                        "why": wearer.voice_problem(),
+                        "audio_t": round(now, 3),
+                    }
+                )
             if outcome.reason == "not_owner":
                 record["heard_word"] = outcome.word
                 self.emit(

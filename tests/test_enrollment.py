@@ -163,4 +163,45 @@ def test_owner_only_rejects_another_voice_even_off() -> None:
     decider.owner_only = False
     assert decider.step(scores, 5.0, voice=(0.2, 0.6)) is not None  # switched off at run time
     decider.owner_only = True
-    assert decider.step(scores, 7.0, voice=None) is not None  # no profile: owner-only cannot judge
+    closed = decider.decide(scores, 7.0, voice=None)  # no usable profile: owner-only fails closed
+    assert closed.reason == "no_voice_profile"  # type: ignore[union-attr]
+
+
+def labelled_bank(n_per_word: int = 20) -> Negatives:
+    """A bank whose unknown windows the general model often takes for a command (above the target)."""
+    plain = bank(n_per_word)
+    labels = np.repeat(np.arange(len(LABELS)), n_per_word)
+    scores = plain.scores.copy()
+    unknown_rows = np.flatnonzero(labels == LABELS.index("unknown"))
+    scores[unknown_rows[: n_per_word // 4]] = unsure("two", n_per_word // 4, 0.75)  # 25 % false accepts
+    return Negatives(plain.embeddings, scores, None, labels)
+
+
+def test_the_false_accept_target_holds_on_the_bank_and_the_levers_round_trip() -> None:
+    negatives = labelled_bank()
+    enrollment = fit(
+        {"two": list(embed("two", WEARER, 5))},
+        labels=LABELS,
+        model_sha256="f" * 64,
+        take_scores={"two": list(unsure("two", 5))},
+        other_speech=list(embed("unknown", WEARER, 4)),
+        other_scores=list(unsure("unknown", 4, 0.6)),
+        bank=negatives,
+        gate=0.2,
+        demote_near_other=True,
+        max_false=0.05,
+    )
+    assert enrollment.unknown_offset > 0 and enrollment.own_other is not None
+    unknown = LABELS.index("unknown")
+    rows = negatives.labels == unknown  # type: ignore[comparison-overlap]
+    adapted = enrollment.adapt_many(negatives.scores[rows], negatives.embeddings[rows])
+    false = (adapted.argmax(1) != unknown) & (adapted.max(1) >= 0.7)
+    assert false.mean() <= 0.05
+    lifted = enrollment.adapt_many(unsure("two", 20), embed("two", WEARER, 20))
+    assert np.mean((lifted.argmax(1) == LABELS.index("two")) & (lifted.max(1) >= 0.7)) >= 0.9
+    again = Enrollment.from_payload(enrollment.to_payload())
+    assert again.gate == 0.2 and again.unknown_offset == enrollment.unknown_offset
+    scores, embeddings = unsure("two", 5), embed("two", WEARER, 5)
+    assert np.allclose(
+        again.adapt_many(scores, embeddings), enrollment.adapt_many(scores, embeddings), atol=1e-4
+    )

@@ -27,7 +27,7 @@ import hashlib
 import json
 import sys
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,7 +44,17 @@ from handd.listen.wearer import BANK_FORMAT, bank_path
 
 UNKNOWN = LABELS.index("unknown")
 THRESHOLD = 0.7
-KS = (1, 3, 5)
+KS = (1, 2, 3, 4, 5)
+SHIPPED = "shipped"
+LEVERS: dict[str, dict[str, Any]] = {
+    SHIPPED: {},  # `enrollment.fit`'s defaults: what the daemon and `handd enroll` do
+    "prototypes": {"boost": 10.0, "max_false": None},  # the first version: lift only, general's rate
+    "no-false-target": {"max_false": None},
+    "false-0.5": {"max_false": 0.005},
+    "gate-0.4": {"gate": 0.4},
+    "near-other": {"demote_near_other": True},
+}
+"""`enrollment.fit` options measured against each other (``handd eval enroll --lever NAME``)."""
 
 
 @dataclass
@@ -64,9 +74,9 @@ class Table:
         return np.array([c.speaker for c in self.clips], object)
 
 
-def _cache_key(model: Classifier, clips: Sequence[Clip], what: str) -> str:
+def _cache_key(tag: str, clips: Sequence[Clip], what: str) -> str:
     digest = hashlib.sha1()
-    digest.update(model.sha256.encode())
+    digest.update(tag.encode())
     digest.update(what.encode())
     for clip in clips:
         digest.update(str(clip.path).encode())
@@ -75,13 +85,13 @@ def _cache_key(model: Classifier, clips: Sequence[Clip], what: str) -> str:
 
 def model_table(model: Classifier, clips: Sequence[Clip], cache: Path | None) -> tuple[Any, Any]:
     """(scores, embeddings) of each clip as `handd classify` sees it (its loudest second)."""
-    path = cache / f"enroll-{_cache_key(model, clips, 'model')}.npz" if cache else None
+    path = cache / f"enroll-{_cache_key(model.sha256, clips, 'model')}.npz" if cache else None
     if path is not None and path.is_file():
         with np.load(path) as data:
             return data["scores"], data["embeddings"]
     scores, embeddings = [], []
     for clip in clips:
-        prediction = model.classify(wavfile.one_second(wavfile.read(clip.path)))
+        prediction = model.classify(wavfile.one_second(wavfile.read(clip.path), model.window_samples))
         assert prediction.embedding is not None
         scores.append([prediction.scores[label] for label in LABELS])
         embeddings.append(prediction.embedding)
@@ -93,16 +103,18 @@ def model_table(model: Classifier, clips: Sequence[Clip], cache: Path | None) ->
 
 
 def ge2e_table(clips: Sequence[Clip], cache: Path | None, model: Classifier) -> npt.NDArray[np.float32]:
-    """The converted GE2E encoder's voice vector of each clip's loudest second, as the daemon computes it."""
+    """The converted GE2E encoder's voice vector of each clip's window (the keyword model's window length:
+    what the daemon's trigger cuts and hands to the encoder)."""
     from handd.listen.speaker import SpeakerEncoder
 
     encoder = SpeakerEncoder.load()
-    path = cache / f"enroll-{_cache_key(model, clips, encoder.tag)}.npz" if cache else None
+    window = model.window_samples
+    path = cache / f"enroll-{_cache_key(f'window {window}', clips, encoder.tag)}.npz" if cache else None
     if path is not None and path.is_file():
         with np.load(path) as data:
             return np.asarray(data["voices"], np.float32)
     out = np.asarray(
-        [encoder.embed(wavfile.one_second(wavfile.read(clip.path))) for clip in clips], np.float32
+        [encoder.embed(wavfile.one_second(wavfile.read(clip.path), window)) for clip in clips], np.float32
     )
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -139,15 +151,18 @@ def write_bank(model: Classifier, table: Table, out: Path | None = None) -> Path
 
         extra["speakers"] = table.voices["ge2e"].astype(np.float16)
         extra["speakers_encoder"] = np.array(SpeakerEncoder.load().tag)
+    temp = path.with_name(f".{path.name}.tmp.npz")  # a reader (the daemon, a test) never sees half a bank
     np.savez_compressed(
-        path,
+        temp,
         format=np.array(BANK_FORMAT),
         model_sha256=np.array(model.sha256),
         embeddings=table.embeddings.astype(np.float16),
         scores=table.scores.astype(np.float16),
+        labels=table.labels().astype(np.int8),
         clips=np.array(len(table.clips)),
         **extra,
     )
+    temp.replace(path)
     return path
 
 
@@ -175,8 +190,13 @@ def protocol(
     reps: int = 3,
     free_clips: int = 6,
     threshold: float = THRESHOLD,
+    options: Mapping[str, Any] | None = None,
+    lever: str = SHIPPED,
+    encoders: Sequence[str] | None = None,
 ) -> list[dict[str, Any]]:
-    """One row per (speaker, k, rep, voice encoder) with every measured figure."""
+    """One row per (speaker, k, rep, voice encoder) with every measured figure. ``options`` go to
+    `enrollment.fit` (the levers); a bank window of the speaker enrolled is never their negative (so the
+    validation speakers can be measured against a bank of the others)."""
     labels, speakers = test.labels(), test.speakers()
     rows: list[dict[str, Any]] = []
     commands = [LABELS.index(c) for c in COMMANDS]
@@ -198,10 +218,25 @@ def protocol(
                 rng.shuffle(own_other)
                 free = own_other[:free_clips]
                 for encoder, voices in test.voices.items():
+                    if encoders is not None and encoder not in encoders:
+                        continue
                     rows.append(
                         _one(
-                            test, bank, speaker, k, rep, encoder, voices, words, enrol, held, free, threshold
+                            test,
+                            bank,
+                            speaker,
+                            k,
+                            rep,
+                            encoder,
+                            voices,
+                            words,
+                            enrol,
+                            held,
+                            free,
+                            threshold,
+                            options or {},
                         )
+                        | {"lever": lever}
                     )
     return rows
 
@@ -219,12 +254,13 @@ def _one(
     held: list[int],
     free: npt.NDArray[np.int64],
     threshold: float,
+    options: Mapping[str, Any],
 ) -> dict[str, Any]:
     labels, speakers = test.labels(), test.speakers()
     e, p = test.embeddings, test.scores
     takes = {LABELS[w]: [e[i] for i in enrol if labels[i] == w] for w in words}
     take_scores = {LABELS[w]: [p[i] for i in enrol if labels[i] == w] for w in words}
-    negatives = Negatives(bank.embeddings, bank.scores, bank.voices.get(encoder))
+    negatives = _bank_without(bank, encoder, speaker)
     enrollment: Enrollment = fit(
         takes,
         labels=LABELS,
@@ -236,6 +272,7 @@ def _one(
         bank=negatives,
         voice_windows=[voices[i] for i in [*enrol, *free]],
         voice_encoder=encoder,
+        **options,
     )
     held_idx = np.array(held)
     unknown_idx = np.setdiff1d(np.flatnonzero(labels == UNKNOWN), free)
@@ -250,6 +287,7 @@ def _one(
     voice = enrollment.voice
     match = np.array([voice.match(v) for v in voices])
     owner_pass = match >= voice.threshold
+    unk_owner_only = unk_after & owner_pass[unknown_idx]
     others_accepted = _decide(enrollment.adapt_many(p[others_cmd], e[others_cmd]), threshold) != UNKNOWN
     mine_rest = np.setdiff1d(np.flatnonzero(~others), [*enrol, *free])
     return {
@@ -265,6 +303,7 @@ def _one(
         "recall_owner_only": float((after_held & owner_pass[held_idx]).mean()),
         "unknown_before": float(unk_before.mean()),
         "unknown_after": float(unk_after.mean()),
+        "unknown_owner_only": float(unk_owner_only.mean()),
         "others_commands": len(others_cmd),
         "others_accepted": float(others_accepted.mean()),
         "others_accepted_owner_only": float((others_accepted & owner_pass[others_cmd]).mean()),
@@ -277,11 +316,23 @@ def _one(
     }
 
 
+def _bank_without(bank: Table, encoder: str, speaker: str) -> Negatives:
+    """The bank as calibration negatives, without the windows of ``speaker`` (if the bank holds any)."""
+    keep = bank.speakers() != speaker
+    voices = bank.voices.get(encoder)
+    if voices is not None and len(voices) == len(bank.clips):
+        voices = voices[keep]
+    elif voices is not None and not keep.all():
+        voices = None  # a subset's voices cannot be matched to the speaker's rows: leave them out
+    return Negatives(bank.embeddings[keep], bank.scores[keep], voices, bank.labels()[keep])
+
+
 def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Per (k, encoder): take-weighted recalls, mean rates, speakers better / not worse."""
     groups: dict[tuple[int, str], list[dict[str, Any]]] = defaultdict(list)
     for row in rows:
-        groups[(row["k"], row["encoder"])].append(row)
+        lever = row.get("lever", SHIPPED)
+        groups[(row["k"], row["encoder"] + ("" if lever == SHIPPED else f" {lever}"))].append(row)
     out: dict[str, Any] = {}
     for (k, encoder), members in sorted(groups.items()):
         weights = np.array([m["held"] for m in members], float)
@@ -304,8 +355,11 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "recall_before": weighted("recall_before"),
             "recall_after": weighted("recall_after"),
             "recall_owner_only": weighted("recall_owner_only"),
+            "speaker_recall_before": float(np.mean([m[0] for m in means.values()])),
+            "speaker_recall_after": float(np.mean([m[1] for m in means.values()])),
             "unknown_before": mean("unknown_before"),
             "unknown_after": mean("unknown_after"),
+            "unknown_owner_only": mean("unknown_owner_only"),
             "others_accepted": mean("others_accepted"),
             "others_accepted_owner_only": mean("others_accepted_owner_only"),
             "others_rejected_by_voice": mean("others_rejected_by_voice"),
@@ -329,10 +383,14 @@ def markdown(summary: dict[str, Any], qualifying: dict[int, int], title: str) ->
     )
     lines += [
         "",
-        "| k, voice encoder | speakers | owner recall before | after | owner-only | unknown accepted "
-        "before | after | others' commands accepted | with owner-only | rejected by voice | voice EER |"
-        " better / improvable (worse) |",
-        "|---" * 13 + "|",
+        "Owner recall is over held-out takes (the speaker with most takes weighs most); per speaker: the "
+        "mean of the speakers' own recalls.",
+        "",
+        "| k, voice encoder | speakers | owner recall before | after | owner-only | per speaker before "
+        "| after | unknown accepted "
+        "before | after | owner-only | others' commands accepted | with owner-only | rejected by voice | "
+        "voice EER | better / improvable (worse) |",
+        "|---" * 16 + "|",
     ]
     for key, s in summary.items():
         cells = [
@@ -341,8 +399,11 @@ def markdown(summary: dict[str, Any], qualifying: dict[int, int], title: str) ->
             _pct(s["recall_before"]),
             _pct(s["recall_after"]),
             _pct(s["recall_owner_only"]),
+            _pct(s["speaker_recall_before"]),
+            _pct(s["speaker_recall_after"]),
             _pct(s["unknown_before"]),
             _pct(s["unknown_after"]),
+            _pct(s["unknown_owner_only"]),
             _pct(s["others_accepted"]),
             _pct(s["others_accepted_owner_only"]),
             _pct(s["others_rejected_by_voice"]),
@@ -361,8 +422,10 @@ def plots(rows: list[dict[str, Any]], test: Table, out: Path) -> list[Path]:
 
     written = []
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    model_rows = [r for r in rows if r["encoder"] == "model"]
-    for k, marker in zip(KS, "o^s", strict=True):
+    rows = [r for r in rows if r.get("lever", SHIPPED) == SHIPPED]
+    first = next(iter(test.voices))
+    model_rows = [r for r in rows if r["encoder"] == first]
+    for k, marker in zip(KS, "o^sDv", strict=True):
         per: dict[str, list[tuple[float, float]]] = defaultdict(list)
         for r in model_rows:
             if r["k"] == k:
@@ -375,10 +438,10 @@ def plots(rows: list[dict[str, Any]], test: Table, out: Path) -> list[Path]:
     axes[0].legend()
     summary = summarize(rows)
     ks = sorted({r["k"] for r in model_rows})
-    before = [summary[f"k={k} model"]["recall_before"] for k in ks]
-    after = [summary[f"k={k} model"]["recall_after"] for k in ks]
-    unk_b = [summary[f"k={k} model"]["unknown_before"] for k in ks]
-    unk_a = [summary[f"k={k} model"]["unknown_after"] for k in ks]
+    before = [summary[f"k={k} {first}"]["recall_before"] for k in ks]
+    after = [summary[f"k={k} {first}"]["recall_after"] for k in ks]
+    unk_b = [summary[f"k={k} {first}"]["unknown_before"] for k in ks]
+    unk_a = [summary[f"k={k} {first}"]["unknown_after"] for k in ks]
     axes[1].plot(ks, before, "o--", label="recall, general")
     axes[1].plot(ks, after, "o-", label="recall, enrolled")
     twin = axes[1].twinx()
@@ -419,6 +482,7 @@ def main(
     cache: Path | None = Path("cache"),
     bank_out: Path | None = None,
     bank_voices: int = 300,
+    levers: Sequence[str] = (),
 ) -> int:
     try:
         model = Classifier.load(model_path or DEFAULT_MODEL, embedding=True)
@@ -432,6 +496,10 @@ def main(
     if bank_out is not None:
         print(f"bank: {write_bank(model, bank, bank_out)}", file=sys.stderr)
     rows = protocol(test, bank, reps=reps)
+    for lever in dict.fromkeys(levers):  # the other levers, with the daemon's voice encoder only
+        if lever != SHIPPED:
+            voice = ["ge2e" if "ge2e" in test.voices else "model"]
+            rows += protocol(test, bank, reps=reps, options=LEVERS[lever], lever=lever, encoders=voice)
     labels, speakers = test.labels(), test.speakers()
     qualifying = {
         k: sum(

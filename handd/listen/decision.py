@@ -11,8 +11,11 @@ Pure and synchronous, on audio time (``now`` in stream seconds). Rules, in the o
 5. In owner-only mode (``owner_only``, or `Decider.owner_only` switched at run time), a word whose voice
    match to the enrollment's voice profile is below the profile's threshold is rejected
    (``reason="not_owner"``), ``off`` included: a person beside the wearer must not move the hand. Without a
-   voice match (no enrollment with a voice profile) owner-only cannot judge and lets words through; the
-   daemon says so in its records and status.
+   voice match (no usable voice profile: no enrollment, a refused one, or its speaker encoder not loaded)
+   owner-only cannot tell the wearer from anyone else and fails closed: every word is rejected
+   (``reason="no_voice_profile"``). For a prosthetic hand a movement nobody wanted is worse than a missed
+   word; ``handctl stop`` still relaxes, and ``handctl owner-only off`` (a deliberate act) lets words
+   through again.
 """
 
 from __future__ import annotations
@@ -28,7 +31,14 @@ from handd.listen.classifier import LABELS
 from handd.settings import setting
 
 RejectReason = Literal[
-    "no_scores", "invalid_scores", "unknown", "below_threshold", "margin", "refractory", "not_owner"
+    "no_scores",
+    "invalid_scores",
+    "unknown",
+    "below_threshold",
+    "margin",
+    "refractory",
+    "not_owner",
+    "no_voice_profile",
 ]
 
 
@@ -60,7 +70,8 @@ class DecisionSettings:
     )
     owner_only: bool = setting(
         False,
-        "accept commands only in the enrolled wearer's voice (needs an enrollment with a voice profile)",
+        "accept commands only in the enrolled wearer's voice (needs an enrollment with a voice profile; "
+        "without a usable one every command is rejected)",
     )
 
     def check(self, key_path: str) -> None:
@@ -135,7 +146,8 @@ class Decider:
     ) -> Accepted | None:
         """The accepted word for ``scores`` at audio time ``now``, or None (see `last_reason`).
 
-        ``voice`` is (match, threshold) against the wearer's voice profile, when there is one."""
+        ``voice`` is (match, threshold) against the wearer's voice profile; None when there is no usable
+        profile (owner-only then rejects every word: ``no_voice_profile``)."""
         outcome = self.decide(scores, now, voice)
         return outcome if isinstance(outcome, Accepted) else None
 
@@ -144,10 +156,11 @@ class Decider:
     ) -> Accepted | Rejected:
         """Like `step`, but a rejection comes back as a `Rejected` carrying its reason."""
         outcome = self._decide(scores, now)
-        if isinstance(outcome, Accepted) and self.owner_only and voice is not None:
-            match, threshold = voice
-            if not match >= threshold:  # NaN fails too
-                outcome = Rejected(outcome.word, outcome.confidence, now, "not_owner", round(match, 4))
+        if isinstance(outcome, Accepted) and self.owner_only:
+            if voice is None:  # fail closed: nobody can be told from the wearer
+                outcome = Rejected(outcome.word, outcome.confidence, now, "no_voice_profile")
+            elif not voice[0] >= voice[1]:  # NaN fails too
+                outcome = Rejected(outcome.word, outcome.confidence, now, "not_owner", round(voice[0], 4))
         if isinstance(outcome, Accepted):
             self._last_accepted_t = now
         self.last = outcome

@@ -32,10 +32,16 @@ from handd.errors import EnrollmentError
 
 FloatArray = npt.NDArray[np.float32]
 VERSION = 1
-BOOST = 10.0
+BOOST = 20.0
 """Log-score gain per unit of cosine similarity above the onset (chosen on the validation speakers)."""
+DEMOTE = 10.0
+"""Log-score loss per unit of cosine similarity below the gate (the gate and near-other levers, off)."""
+MAX_FALSE = 0.01
+"""The false-accept rate on the bank's unknown windows that an enrollment holds (issue 15's target;
+chosen with `BOOST` on the validation speakers, docs/ENROLL.md)."""
 TAU_GRID: tuple[float, ...] = tuple(round(0.2 + 0.025 * i, 3) for i in range(33))  # 0.2 .. 1.0
 SCORE_FLOOR = 1e-4
+OFFSET_GRID: tuple[float, ...] = tuple(0.25 * i for i in range(25))  # 0 .. 6
 VOICE_FALSE_ACCEPT = 0.05
 """Owner-only's voice threshold is set where this share of the bank's other voices would pass ..."""
 OWNER_MISS = 0.02
@@ -59,6 +65,9 @@ class Negatives:
     """(n, len(labels)) the general model's probabilities."""
     speakers: FloatArray | None = None
     """(n, d_voice) speaker embeddings of the same windows (for the owner-only threshold), if known."""
+    labels: npt.NDArray[np.int64] | None = None
+    """(n,) each window's true label (an index into the model's labels), if known: then a window of word w
+    is no negative for w, and the unknown windows give the false-accept rate the fit holds (`max_false`)."""
 
     @classmethod
     def empty(cls, dim: int, labels: int) -> Negatives:
@@ -111,6 +120,15 @@ class Enrollment:
     created: str = ""
     info: Mapping[str, Any] = field(default_factory=dict)
     """Counts and calibration figures, for `handctl enroll --status`."""
+    gate: float | None = None
+    """An enrolled word is demoted in a window whose match to its nearest take is below this (None: off)."""
+    own_other: FloatArray | None = None
+    """(n, d) centred unit embeddings of the wearer's windows that are no command (free speech): an enrolled
+    word is demoted in a window nearer to one of them than to the word's nearest take."""
+    unknown_offset: float = 0.0
+    """Added to ``unknown``'s log-score (calibrated on the bank's unknown windows: `fit`'s ``max_false``)."""
+    demote: float = DEMOTE
+    """Log-score loss per unit of cosine similarity below the gate (or behind a free-speech window)."""
 
     def adapt(self, scores: npt.NDArray[Any], embedding: npt.NDArray[Any]) -> FloatArray:
         """Adapted probabilities (in `labels` order) for one window."""
@@ -120,16 +138,25 @@ class Enrollment:
         return adapted
 
     def adapt_many(self, scores: npt.NDArray[Any], embeddings: npt.NDArray[Any]) -> FloatArray:
-        logits = np.log(np.clip(np.asarray(scores, np.float64), SCORE_FLOOR, 1.0))
         z = _normalize(np.asarray(embeddings, np.float32) - self.center)
-        for word, model in self.words.items():
-            column = self.labels.index(word)
-            match = (z @ model.takes.T).max(axis=1)
-            logits[:, column] += self.boost * np.maximum(0.0, match - model.tau)
-        logits -= logits.max(axis=1, keepdims=True)
-        probs = np.exp(logits)
-        adapted: FloatArray = (probs / probs.sum(axis=1, keepdims=True)).astype(np.float32)
-        return adapted
+        lifts = {
+            word: _lift(self._matches(z, model.takes), model.tau, self._levers(), self._own_match(z))
+            for word, model in self.words.items()
+        }
+        return _apply(scores, lifts, self.labels, self.unknown_offset)
+
+    def _levers(self) -> _Levers:
+        return _Levers(self.boost, self.gate, self.demote)
+
+    @staticmethod
+    def _matches(z: FloatArray, takes: FloatArray) -> FloatArray:
+        matches: FloatArray = (z @ takes.T).max(axis=1)
+        return matches
+
+    def _own_match(self, z: FloatArray) -> FloatArray | None:
+        if self.own_other is None or not len(self.own_other):
+            return None
+        return self._matches(z, self.own_other)
 
     def adapt_scores(self, scores: Mapping[str, float], embedding: npt.NDArray[Any]) -> dict[str, float]:
         vector = np.array([float(scores.get(label, 0.0)) for label in self.labels], np.float32)
@@ -156,6 +183,10 @@ class Enrollment:
             "labels": list(self.labels),
             "threshold": self.threshold,
             "boost": self.boost,
+            "gate": self.gate,
+            "demote": self.demote,
+            "unknown_offset": self.unknown_offset,
+            "own_other": None if self.own_other is None else [_floats(row) for row in self.own_other],
             "center": _floats(self.center),
             "words": {
                 word: {"tau": model.tau, "takes": [_floats(row) for row in model.takes]}
@@ -199,7 +230,16 @@ class Enrollment:
                     int(entry["windows"]),
                     None if entry.get("center") is None else np.asarray(entry["center"], np.float32),
                 )
+            own_other = None
+            if payload.get("own_other") is not None:
+                own_other = np.asarray(payload["own_other"], np.float32).reshape(-1, center.shape[0])
+                own_other = _normalize(own_other)
+            gate = payload.get("gate")
             return cls(
+                gate=None if gate is None else float(gate),
+                demote=float(payload.get("demote", DEMOTE)),
+                unknown_offset=float(payload.get("unknown_offset", 0.0)),
+                own_other=own_other,
                 model_sha256=str(payload["model"]["sha256"]),
                 model_name=str(payload["model"].get("name", "")),
                 labels=labels,
@@ -217,6 +257,43 @@ class Enrollment:
 
 def _floats(values: npt.NDArray[Any]) -> list[float]:
     return [round(float(v), 6) for v in np.asarray(values).reshape(-1)]
+
+
+@dataclass(frozen=True)
+class _Levers:
+    boost: float
+    gate: float | None
+    demote: float
+
+
+def _lift(
+    match: FloatArray, tau: float, levers: _Levers, own_match: FloatArray | None
+) -> npt.NDArray[np.float64]:
+    """What an enrolled word's log-score gains (or loses) in each window, from its nearest-take match."""
+    lift = levers.boost * np.maximum(0.0, match.astype(np.float64) - tau)
+    if levers.gate is not None:
+        lift -= levers.demote * np.maximum(0.0, levers.gate - match)
+    if own_match is not None:
+        lift -= levers.demote * np.maximum(0.0, own_match - match)
+    return lift
+
+
+def _apply(
+    scores: npt.NDArray[Any],
+    lifts: Mapping[str, npt.NDArray[np.float64]],
+    labels: Sequence[str],
+    unknown_offset: float,
+    unknown_label: str = "unknown",
+) -> FloatArray:
+    logits = np.log(np.clip(np.asarray(scores, np.float64), SCORE_FLOOR, 1.0))
+    for word, lift in lifts.items():
+        logits[:, labels.index(word)] += lift
+    if unknown_offset:
+        logits[:, labels.index(unknown_label)] += unknown_offset
+    logits -= logits.max(axis=1, keepdims=True)
+    probs = np.exp(logits)
+    adapted: FloatArray = (probs / probs.sum(axis=1, keepdims=True)).astype(np.float32)
+    return adapted
 
 
 def _decide(probs: npt.NDArray[Any], threshold: float, unknown: int) -> npt.NDArray[np.int64]:
@@ -241,6 +318,10 @@ def fit(
     boost: float = BOOST,
     unknown_label: str = "unknown",
     center_on: str = "wearer",
+    gate: float | None = None,
+    demote_near_other: bool = False,
+    demote: float = DEMOTE,
+    max_false: float | None = MAX_FALSE,
 ) -> Enrollment:
     """An enrollment from the wearer's takes (word -> embeddings) and what calibrates it.
 
@@ -250,6 +331,11 @@ def fit(
     embeddings when ``voice_encoder`` is ``model``); with them the enrollment gets a voice profile whose
     threshold lets `VOICE_FALSE_ACCEPT` of the bank's other voices through (without a bank: the lowest
     leave-one-out match of the wearer's own windows).
+
+    Levers (docs/ENROLL.md measures each): ``gate`` demotes an enrolled word in windows whose match to its
+    nearest take is below it; ``demote_near_other`` demotes it in windows nearer to one of the wearer's
+    non-command windows than to its nearest take; ``max_false`` raises ``unknown`` until no more than that
+    share of the bank's unknown windows (and the wearer's other speech) is accepted as a command.
     """
     started = time.perf_counter()
     labels = tuple(labels)
@@ -271,42 +357,71 @@ def fit(
         center = everything.mean(axis=0).astype(np.float32)
 
     # Calibration negatives, per word: the bank, the wearer's other speech, the wearer's other words.
-    neg_e = [bank.embeddings] if bank is not None else []
-    neg_p = [bank.scores] if bank is not None else []
-    neg_word: list[npt.NDArray[Any]] = [np.full(len(bank), "", object)] if bank is not None else []
+    # ``neg_label``: a negative's true label where known (-1: some other speech), ``neg_own``: its row in
+    # the wearer's other speech (-1: none), so its match to the other speech leaves itself out.
+    neg_e, neg_p, neg_label, neg_own = [], [], [], []
+    if bank is not None:
+        neg_e.append(bank.embeddings)
+        neg_p.append(bank.scores)
+        known = bank.labels is not None and len(bank.labels) == len(bank)
+        neg_label.append(np.asarray(bank.labels, np.int64) if known else np.full(len(bank), -1, np.int64))
+        neg_own.append(np.full(len(bank), -1, np.int64))
     if len(own_other) and len(other_scores) == len(own_other):
         neg_e.append(own_other)
         neg_p.append(np.asarray(list(other_scores), np.float32).reshape(-1, n_labels))
-        neg_word.append(np.full(len(own_other), "", object))
+        neg_label.append(np.full(len(own_other), unknown, np.int64))
+        neg_own.append(np.arange(len(own_other)))
     if take_scores is not None:
         for word, embeddings in words.items():
             scored = np.asarray(list(take_scores.get(word, ())), np.float32).reshape(-1, n_labels)
             if len(scored) == len(embeddings):
                 neg_e.append(embeddings)
                 neg_p.append(scored)
-                neg_word.append(np.full(len(embeddings), word, object))
+                neg_label.append(np.full(len(embeddings), labels.index(word), np.int64))
+                neg_own.append(np.full(len(embeddings), -1, np.int64))
     negatives_e = np.concatenate(neg_e) if neg_e else np.zeros((0, dim), np.float32)
     negatives_p = np.concatenate(neg_p) if neg_p else np.zeros((0, n_labels), np.float32)
-    negatives_word = np.concatenate(neg_word) if neg_word else np.zeros(0, object)
+    negatives_label = np.concatenate(neg_label) if neg_label else np.zeros(0, np.int64)
+    negatives_own = np.concatenate(neg_own) if neg_own else np.zeros(0, np.int64)
 
     models = {word: WordModel(_normalize(e - center), 1.0) for word, e in words.items()}
-    base_logits = np.log(np.clip(negatives_p.astype(np.float64), SCORE_FLOOR, 1.0))
-    baseline = _decide(negatives_p, threshold, unknown) if len(negatives_p) else np.zeros(0, np.int64)
+    own_units = _normalize(own_other - center) if demote_near_other and len(own_other) else None
+    levers = _Levers(boost, gate, demote)
     z = _normalize(negatives_e - center) if len(negatives_e) else negatives_e
+    own_match = None
+    if own_units is not None:
+        similarity = z @ own_units.T
+        rows = np.flatnonzero(negatives_own >= 0)
+        similarity[rows, negatives_own[rows]] = -np.inf  # leave the window itself out
+        own_match = similarity.max(axis=1) if own_units.shape[0] > 1 else None
+        if own_match is not None:
+            own_match = np.where(np.isfinite(own_match), own_match, -1.0).astype(np.float32)
+    # With ``max_false``: first the rise of unknown that holds the general model to that false-accept rate
+    # on the bank's unknown windows; the onsets are then calibrated on top of it (no more negatives than the
+    # risen general model accepts), so the lifts win back the wearer's words and not the others'.
+    offset = 0.0
     calibration: dict[str, Any] = {}
+    unknown_rows = negatives_label == unknown
+    if max_false is not None and unknown_rows.any():
+        for candidate in OFFSET_GRID:
+            offset = candidate
+            probs = _apply(negatives_p[unknown_rows], {}, labels, offset, unknown_label)
+            false = float(np.mean(_decide(probs, threshold, unknown) != unknown))
+            if false <= max_false:
+                break
+        calibration["unknown_offset"] = {"offset": offset, "false_accepted_by_model": round(false, 4)}
+    base = _apply(negatives_p, {}, labels, offset, unknown_label) if len(negatives_p) else negatives_p
+    baseline = _decide(base, threshold, unknown) if len(negatives_p) else np.zeros(0, np.int64)
     for word in words:
         column = labels.index(word)
-        keep = negatives_word != word  # a take of this word is no negative for it
+        keep = negatives_label != column  # a take (or bank window) of this word is no negative for it
         allowed = int(np.sum(baseline[keep] == column))
-        logits = base_logits[keep]
-        match = (z[keep] @ models[word].takes.T).max(axis=1) if keep.any() else np.zeros(0)
+        match = (z[keep] @ models[word].takes.T).max(axis=1) if keep.any() else np.zeros(0, np.float32)
+        own = own_match[keep] if own_match is not None else None
         chosen = 1.0
         for tau in TAU_GRID:  # lowest onset (largest lift) that accepts no negative more often
-            lifted = logits.copy()
-            lifted[:, column] += boost * np.maximum(0.0, match - tau)
-            lifted -= lifted.max(axis=1, keepdims=True)
-            probs = np.exp(lifted)
-            probs /= probs.sum(axis=1, keepdims=True)
+            lift = _lift(match, tau, levers, own)
+            probs = _apply(negatives_p[keep], {word: lift}, labels, offset, unknown_label)
             if int(np.sum(_decide(probs, threshold, unknown) == column)) <= allowed:
                 chosen = tau
                 break
@@ -334,6 +449,10 @@ def fit(
         boost=boost,
         created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         info=info,
+        gate=gate,
+        own_other=own_units,
+        unknown_offset=offset,
+        demote=demote,
     )
 
 

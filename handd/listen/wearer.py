@@ -12,6 +12,7 @@ enrollment. The hand side of enrolling (relaxed, disarmed) is the daemon's busin
 from __future__ import annotations
 
 import time
+import zipfile
 from collections.abc import Callable, Mapping
 from dataclasses import replace
 from pathlib import Path
@@ -38,15 +39,23 @@ def bank_path(model_path: str | Path) -> Path:
 
 
 def load_bank(model: Classifier, speaker: SpeakerEncoder | None = None) -> Negatives | None:
-    """The model's bank of other speakers' windows (embeddings, scores), if it ships one for this model;
-    with the voices of a subset of them when they were made with ``speaker``."""
+    """The model's bank of other speakers' windows (embeddings, scores, labels), None if it ships none;
+    with the voices of a subset of them when they were made with ``speaker``. A bank that is not this
+    model's (its sha256), of another format or unreadable raises `EnrollmentError`: calibrating on another
+    network's embeddings would be meaningless."""
     path = bank_path(model.model_path)
     if not path.is_file():
         return None
     try:
         with np.load(path, allow_pickle=False) as data:
-            if str(data["format"]) != BANK_FORMAT or str(data["model_sha256"]) != model.sha256:
-                return None
+            if str(data["format"]) != BANK_FORMAT:
+                raise EnrollmentError(str(path), f"calibration bank format is not {BANK_FORMAT!r}")
+            if str(data["model_sha256"]) != model.sha256:
+                raise EnrollmentError(
+                    str(path),
+                    f"calibration bank was made for model sha256 {str(data['model_sha256'])[:12]}..., not "
+                    f"{model.model_path.name} ({model.sha256[:12]}...): handd eval enroll --write-bank",
+                )
             speakers = None
             if (
                 speaker is not None
@@ -54,11 +63,12 @@ def load_bank(model: Classifier, speaker: SpeakerEncoder | None = None) -> Negat
                 and str(data["speakers_encoder"]) == speaker.tag
             ):
                 speakers = data["speakers"].astype(np.float32)
+            labels = data["labels"].astype(np.int64) if "labels" in data.files else None
             return Negatives(
-                data["embeddings"].astype(np.float32), data["scores"].astype(np.float32), speakers
+                data["embeddings"].astype(np.float32), data["scores"].astype(np.float32), speakers, labels
             )
-    except (OSError, KeyError, ValueError):
-        return None
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as error:
+        raise EnrollmentError(str(path), f"calibration bank is unreadable ({error})") from None
 
 
 def fit_session(
@@ -113,31 +123,60 @@ class Wearer:
         self.active: Enrollment | None = None
         self.problem: str | None = None
         self.session: GuidedSession | None = None
-        self.bank = load_bank(model, speaker) if model.has_embedding else None
+        self.bank: Negatives | None = None
+        self.bank_problem: str | None = None
+        if model.has_embedding:
+            try:
+                self.bank = load_bank(model, speaker)
+            except EnrollmentError as error:
+                self.bank_problem = str(error)
+                emit({"event": "bank_refused", **error.context()})
+            else:
+                if self.bank is None:
+                    self.bank_problem = f"no calibration bank {bank_path(model.model_path)} for this model"
         self.owner_only = settings.owner_only
 
     # -- start-up
 
     def load(self) -> None:
         self.active, self.problem = None, None
-        if self.path is None or not self.path.exists():
-            return
-        try:
-            payload = enroll_store.load(self.path, self.model.sha256)
-            self.active = Enrollment.from_payload(payload, str(self.path))
-        except EnrollmentError as error:
-            self.problem = str(error)
-            self.emit({"event": "enrollment_refused", **error.context()})
-            return
-        self.emit({"event": "enrollment_loaded", "file": str(self.path), **self.active.summary()})
-        if self.owner_only and not self.voice_available:
-            self.emit({"event": "owner_only_unavailable", "why": self._voice_problem()})
+        if self.path is not None and self.path.exists():
+            try:
+                payload = enroll_store.load(self.path, self.model.sha256)
+                self.active = Enrollment.from_payload(payload, str(self.path))
+            except EnrollmentError as error:
+                self.problem = str(error)
+                self.emit({"event": "enrollment_refused", **error.context()})
+            else:
+                self.emit({"event": "enrollment_loaded", "file": str(self.path), **self.active.summary()})
+        self._say_if_closed()
 
-    def _voice_problem(self) -> str:
+    def _say_if_closed(self) -> None:
+        """One record when owner-only is on without a usable voice profile: it then rejects every word."""
+        if self.owner_only and not self.voice_available:
+            self.emit(
+                {
+                    "event": "owner_only_unavailable",
+                    "why": self.voice_problem(),
+                    "commands": "rejected (no_voice_profile) until an enrollment with a voice profile is "
+                    "active or owner-only is turned off",
+                }
+            )
+
+    def voice_problem(self) -> str:
+        """Why owner-only cannot match voices now (empty when it can)."""
         voice = self.active.voice if self.active is not None else None
+        if self.active is None:
+            if self.problem:
+                return f"the enrollment was refused: {self.problem}"
+            if self.path is None:
+                return "no enrollment is configured (decision.enrollment)"
+            return f"no enrollment at {self.path}"
         if voice is None:
-            return "no enrollment with a voice profile"
-        return f"the voice profile was made with {voice.encoder}, which is not loaded"
+            return "the enrollment has no voice profile"
+        if not self.voice_available:
+            return f"the voice profile was made with {voice.encoder}, which is not loaded"
+        return ""
 
     # -- every window
 
@@ -172,7 +211,7 @@ class Wearer:
     def status(self) -> Record:
         owner = "on" if self.owner_only else "off"
         if self.owner_only and not self.voice_available:
-            owner = f"on (unavailable: {self._voice_problem()})"
+            owner = f"on, rejecting every command ({self.voice_problem()})"
         status: Record = {
             "active": self.active is not None,
             "file": str(self.path) if self.path else None,
@@ -187,9 +226,17 @@ class Wearer:
         return status
 
     def set_owner_only(self, on: bool) -> Record:
-        if on and (self.active is None or self.active.voice is None):
+        if on and not self.voice_available:
+            still = (
+                "; it is on now and rejects every command until then (handctl owner-only off lets words "
+                "through)"
+                if self.owner_only
+                else ""
+            )
             raise ControlError(
-                "refused", "owner-only needs an enrollment with a voice profile: handctl enroll"
+                "refused",
+                f"owner-only needs an active enrollment with a voice profile ({self.voice_problem()}): "
+                f"handctl enroll{still}",
             )
         self.owner_only = on
         self.emit({"event": "owner_only", "on": on})
@@ -200,6 +247,8 @@ class Wearer:
             raise ControlError("refused", "no enrollment file is configured (decision.enrollment)")
         if not self.model.has_embedding:
             raise ControlError("refused", "the model exposes no embedding to enroll on")
+        if self.bank is None:  # uncalibrated, an enrollment would let other words through more often
+            raise ControlError("refused", f"cannot calibrate an enrollment: {self.bank_problem}")
         if self.session is not None:
             raise ControlError("refused", "an enrollment is already running")
         settings = self.enroll_settings
@@ -239,6 +288,7 @@ class Wearer:
                 raise ControlError("refused", str(error)) from None
         self.active, self.problem = None, None
         self.emit({"event": "enrollment_reset", "file": str(self.path), "removed": removed})
+        self._say_if_closed()
         return {"removed": removed}
 
     # -- the guided session
@@ -335,14 +385,19 @@ def recordings(paths: list[Path]) -> list[Path]:
 
 
 def speech_windows(
-    samples: npt.NDArray[np.float64], window: int = 16000, hop: int = 8000, below_peak_db: float = 20.0
+    samples: npt.NDArray[np.float64],
+    window: int = 16000,
+    hop: int | None = None,
+    below_peak_db: float = 20.0,
 ) -> list[npt.NDArray[np.float64]]:
-    """A long recording of free speech as 1 s windows (half overlapping) that hold speech: windows within
-    ``below_peak_db`` of the loudest one. A clip of 1.5 s or less is one window, as `classify` takes it."""
+    """A long recording of free speech as windows of the model's length (half overlapping: ``hop``) that
+    hold speech: windows within ``below_peak_db`` of the loudest one. A clip of 1.5 windows or less is one
+    window, as `classify` takes it."""
     from handd.listen.wavfile import one_second
 
+    hop = hop or window // 2
     if samples.shape[0] <= window * 3 // 2:
-        return [one_second(samples)]
+        return [one_second(samples, window)]
     starts = range(0, samples.shape[0] - window + 1, hop)
     chunks = [samples[start : start + window] for start in starts]
     power = np.array([float(np.mean(c * c)) + 1e-9 for c in chunks])
@@ -365,7 +420,8 @@ def enroll_files(
     for path in recordings(paths):
         samples = wavfile.read(path)
         word = label_of_file(path, model.labels)
-        windows = [wavfile.one_second(samples)] if word else speech_windows(samples)
+        length = model.window_samples
+        windows = [wavfile.one_second(samples, length)] if word else speech_windows(samples, length)
         for window in windows:
             prediction = model.classify(window)
             assert prediction.embedding is not None
@@ -382,6 +438,12 @@ def enroll_files(
         raise EnrollmentError(
             "enrollment", "no recording of a command word (name a folder or file after the word)"
         )
+    bank = load_bank(model, speaker)
+    if bank is None:  # uncalibrated, an enrollment would let other words through more often
+        raise EnrollmentError(
+            str(bank_path(model.model_path)),
+            "no calibration bank for this model: handd eval enroll --write-bank",
+        )
     enrollment = fit(
         takes,
         labels=model.labels,
@@ -391,7 +453,7 @@ def enroll_files(
         take_scores=take_scores,
         other_speech=other,
         other_scores=other_scores,
-        bank=load_bank(model, speaker),
+        bank=bank,
         voice_windows=voices,
         voice_encoder=speaker.tag if speaker is not None else "model",
     )
