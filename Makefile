@@ -68,12 +68,15 @@ report: $(BENCH_STAMP)
 
 # Retrains the shipped models from ../shared/data/speech (or DATA=...) and writes models/*.tflite + .json,
 # then the enrollment calibration banks of the models enrollment runs on (tied to each model's sha256).
+# CACHE=~/.cache/handd reuses features computed elsewhere (the encoder's take 35 minutes from nothing).
 DATA ?= ../shared/data/speech
+CACHE ?= cache
 model: $(STAMP)
 	@start=$$(date +%s); \
-	$(BIN)/handd train $(DATA) --arch whisper --out models/whisper.tflite && \
-	$(BIN)/handd train $(DATA) --arch paper --out models/paper.tflite && \
-	$(BIN)/handd train $(DATA) --arch kws --out models/kws.tflite && \
+	$(BIN)/handd train $(DATA) --arch whisper --out models/whisper.tflite --cache $(CACHE) && \
+	echo "make model: whisper in $$(( ($$(date +%s) - start) / 60 )) min" && \
+	$(BIN)/handd train $(DATA) --arch paper --out models/paper.tflite --cache $(CACHE) && \
+	$(BIN)/handd train $(DATA) --arch kws --out models/kws.tflite --cache $(CACHE) && \
 	for m in whisper kws; do \
 		$(BIN)/handd eval enroll $(DATA) --model models/$$m.tflite --voice model --voice ge2e \
 			--write-bank models/$$m.bank.npz --out runs/enroll-$$m || exit 1; \

@@ -70,7 +70,7 @@ def test_whisper_training_end_to_end(toy: Path, tmp_path: Path) -> None:
     encoder.write_ct2(weights, encoder.random_weights(width=16, heads=2, layers=1))
     out = tmp_path / "whisper.tflite"
     settings = train_whisper.WhisperTrainSettings(
-        epochs=2, copies=1, noise_windows=4, half_word_windows=4, synth=False, processes=1
+        epochs=2, copies=1, noise_windows=4, half_word_windows=4, synth=False, processes=1, heads=2, mixup=0.4
     )
     augment = RoomAugmentSettings(rooms=2)
     sidecar = train_whisper.run(
@@ -79,6 +79,9 @@ def test_whisper_training_end_to_end(toy: Path, tmp_path: Path) -> None:
     assert sidecar["feature"] == features.WHISPER.to_dict()
     assert sidecar["embedding"]["size"] == 32
     assert {"val", "test", "val noisy", "test noisy"} <= set(sidecar["metrics"])
+    assert sidecar["training"]["heads"] == 2 and sidecar["training"]["calibrate_on"] == "clean+noisy"
+    people = sidecar["metrics"]["test"]["speaker_balanced"]["@0.7"]["overall"]
+    assert 0.0 <= people["balanced_accuracy"] <= 1.0 and "unknown_accepted" in people
     model = Classifier.load(out)
     assert model.window_samples == 24000 and model.has_embedding
     clip = wavfile.one_second(wavfile.read(toy / "two" / "s0_0.wav"), model.window_samples)
@@ -94,3 +97,55 @@ def test_whisper_training_end_to_end(toy: Path, tmp_path: Path) -> None:
     train_whisper.run(toy, out, settings, tmp_path / "cache", augment_settings=augment, weights_path=weights)
     assert sorted(p.name for p in (tmp_path / "cache" / "whisper").iterdir()) == cached
     assert json.loads(out.with_suffix(".json").read_text())["provenance"]["sha256"]
+
+
+def _blobs(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nine Gaussian blobs in 24 dimensions, one per label: separable, but not at the first step."""
+    rng = np.random.default_rng(seed)
+    centres = np.random.default_rng(99).standard_normal((len(LABELS), 24)) * 1.5
+    y = rng.integers(0, len(LABELS), n)
+    return (centres[y] + rng.standard_normal((n, 24))).astype(np.float32), y.astype(np.int64)
+
+
+@pytest.mark.parametrize("mixup", [0.0, 0.4])
+def test_dense_head_learns_and_is_seeded(mixup: float) -> None:
+    x, y = _blobs(3000, 0)
+    test_x, test_y = _blobs(600, 1)
+    settings = train_whisper.WhisperTrainSettings(epochs=8, batch_size=64, hidden=32, mixup=mixup)
+    weights = np.ones(len(y), np.float32)
+    runs = [list(train_whisper.train_dense_head(x, y, weights, settings, seed)) for seed in (0, 0, 1)]
+    losses = [loss for _, _, loss in runs[0]]
+    assert [epoch for epoch, _, _ in runs[0]] == list(range(1, 9))
+    assert losses[-1] < 0.6 * losses[0], losses
+    head = runs[0][-1][1]
+    assert np.mean(np.argmax(head.logits(test_x), 1) == test_y) > 0.9
+    np.testing.assert_array_equal(head.w1, runs[1][-1][1].w1)  # the same seed, the same head
+    assert not np.allclose(head.w1, runs[2][-1][1].w1)
+
+
+def test_ensemble_graph_averages_the_heads_logits_with_the_bias() -> None:
+    """The shipped Keras head (pooling, N heads, logits averaged, softmax) equals the numpy heads' mean."""
+    rng = np.random.default_rng(3)
+    encoded = rng.standard_normal((5, 7, 12)).astype(np.float32)
+    heads = [
+        train_whisper.DenseHead(
+            rng.standard_normal((24, 6)).astype(np.float32),
+            rng.standard_normal(6).astype(np.float32),
+            rng.standard_normal((6, len(LABELS))).astype(np.float32),
+            rng.standard_normal(len(LABELS)).astype(np.float32),
+        )
+        for _ in range(3)
+    ]
+    shipped = train_whisper.build_head(7, 12, 6, heads=3)
+    bias = 1.5
+    for i, head in enumerate(heads):
+        offsets = head.b2.copy()
+        offsets[LABELS.index("unknown")] += bias
+        shipped.get_layer(f"hidden_{i}").set_weights([head.w1, head.b1])
+        shipped.get_layer(f"logits_{i}").set_weights([head.w2, offsets])
+    pooled = encoder.pooled(encoded)
+    mean = np.mean([head.logits(pooled) for head in heads], axis=0)
+    mean[:, LABELS.index("unknown")] += bias
+    expected = np.exp(mean - mean.max(1, keepdims=True))
+    expected /= expected.sum(1, keepdims=True)
+    np.testing.assert_allclose(shipped.predict(encoded, verbose=0), expected, atol=1e-5)

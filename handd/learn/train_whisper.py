@@ -24,7 +24,7 @@ import json
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -46,7 +46,7 @@ from handd.settings import setting
 NEAR_WORDS: tuple[str, ...] = ("often", "of", "won", "to", "tree", "for", "fife", "hero", "own")
 """Words that sound like a command (issue 14): synthesized again, ``near_word_clips`` each."""
 PARAMS = features.WHISPER
-CACHE_VERSION = "whisper-v1"
+CACHE_VERSION = "whisper-v2"
 
 
 @dataclass(frozen=True)
@@ -71,6 +71,12 @@ class WhisperTrainSettings:
         0.01, "validation unknown accepted (speaker-balanced, at threshold) the unknown bias aims at", min=0
     )
     max_minutes: float = setting(60.0, "stop training after this many minutes (wall clock)", min=0)
+    heads: int = setting(5, "heads (seeds seed, seed + 1, ...), one process each; logits averaged", min=1)
+    calibrate_on: str = setting(
+        "clean+noisy", "validation windows the epoch and the unknown bias are chosen on: clean or clean+noisy"
+    )
+    mixup: float = setting(0.0, "Beta(mixup, mixup) mixing of training pairs (0: none)", min=0)
+    unknown_weight: float = setting(1.0, "extra weight of the unknown (negative) training windows", min=0)
 
 
 @dataclass
@@ -191,7 +197,12 @@ def run(
     print(f"encoder features ready in {(time.monotonic() - started) / 60:.1f} min", flush=True)
     train_set = _concat([sets[k] for k in ("train", "synthetic", "noise_only", "half_word") if k in sets])
 
-    head, history, unknown_bias = fit_head(train_set, sets["val"], settings, time.monotonic())
+    if settings.calibrate_on not in ("clean", "clean+noisy"):
+        raise TrainingError(f"calibrate_on {settings.calibrate_on!r} is not clean or clean+noisy")
+    choose_on = sets["val"]
+    if settings.calibrate_on == "clean+noisy" and "val noisy" in sets:
+        choose_on = _concat([sets["val"], sets["val noisy"]])
+    head, history, unknown_bias = fit_head(train_set, choose_on, settings, time.monotonic())
     out.parent.mkdir(parents=True, exist_ok=True)
     head_path = cache / "whisper" / f"head-{out.stem}-seed{settings.seed}.keras"
     head.save(head_path)  # to export other quantizations without training again
@@ -202,7 +213,7 @@ def run(
     sidecar = _sidecar(out, settings, augment_cfg, provenance, dataset, synthetic, train_set, unknown_bias)
     sidecar["training"]["epochs_run"] = len(history["loss"])
     write_sidecar(out, sidecar)
-    classifier = Classifier.load(out)
+    Classifier.load(out)  # refuses a model its sidecar disagrees with, before the scoring
 
     report = evaluate.Report(title=f"whisper ({out.name})")
     metrics: dict[str, Any] = {}
@@ -211,7 +222,7 @@ def run(
             continue
         chosen = sets[name]
         assert chosen.mels is not None
-        probs = np.stack([classifier.scores(m.astype(np.float32)) for m in chosen.mels]).astype(np.float32)
+        probs = _scores_of(out, chosen.mels, settings.processes)
         result = report.add(
             name, f"tflite {settings.quantization}", chosen.y, probs, chosen.sources, chosen.speakers
         )
@@ -228,6 +239,30 @@ def run(
     print(text, flush=True)
     print(f"handd train: {out} in {sidecar['training']['minutes']} min", flush=True)
     return sidecar
+
+
+_SCORER: Classifier | None = None
+
+
+def _score_chunk(mels: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    assert _SCORER is not None
+    return np.stack([_SCORER.scores(m.astype(np.float32)) for m in mels]).astype(np.float32)
+
+
+def _scores_of(model_path: Path, mels: npt.NDArray[np.float32], processes: int) -> npt.NDArray[np.float32]:
+    """The exported model's scores of ``mels`` through LiteRT (one thread each, ``processes`` of them)."""
+    global _SCORER
+    chunks = np.array_split(mels, max(1, min(processes, len(mels) // 50)))
+    _SCORER = Classifier.load(model_path)
+    try:
+        if len(chunks) == 1:
+            return _score_chunk(mels)
+        import multiprocessing
+
+        with multiprocessing.get_context("fork").Pool(len(chunks)) as pool:
+            return np.concatenate(pool.map(_score_chunk, chunks, chunksize=1))
+    finally:
+        _SCORER = None
 
 
 # ---------------------------------------------------------------------------------------------- features
@@ -388,9 +423,11 @@ def _cache_key(
             [PARAMS.to_dict(), decided_by, context.encoder_path.name, CACHE_VERSION], sort_keys=True
         ).encode()
     )
+    # By content, not by path or mtime: a copy of the data folder, or the same folder named from another
+    # directory, reuses the features (35 minutes of extraction from nothing).
     for clip in clips:
-        stat = clip.path.stat()
-        digest.update(f"{clip.path}|{stat.st_size}|{stat.st_mtime_ns}|{clip.label}\n".encode())
+        content = hashlib.sha1(clip.path.read_bytes()).hexdigest() if clip.path.is_file() else "-"
+        digest.update(f"{clip.path.name}|{content}|{clip.label}\n".encode())
     return digest.hexdigest()[:20]
 
 
@@ -406,34 +443,110 @@ def _concat(sets: Sequence[EncodedSet]) -> EncodedSet:
 # -------------------------------------------------------------------------------------------------- head
 
 
-def build_head(steps: int, width: int, hidden: int, dropout: float) -> Any:
-    """Encoder features (steps, width) -> mean and max over time -> dense -> probabilities (what ships)."""
+def build_head(steps: int, width: int, hidden: int, heads: int = 1) -> Any:
+    """Encoder features (steps, width) -> mean and max over time -> ``heads`` dense heads (hidden ReLU,
+    logits) -> their logits averaged -> probabilities: what ships (training is `train_dense_head`)."""
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     import keras
 
     inputs = keras.Input((steps, width), name="encoded")
     pooled = keras.layers.Concatenate(name="pool")(
         [keras.layers.GlobalAveragePooling1D()(inputs), keras.layers.GlobalMaxPooling1D()(inputs)]
     )
-    return keras.Model(inputs, _dense_layers(pooled, hidden, dropout), name="whisper_head")
+    logits = [
+        keras.layers.Dense(len(LABELS), name=f"logits_{i}")(
+            keras.layers.Dense(hidden, activation="relu", name=f"hidden_{i}")(pooled)
+        )
+        for i in range(heads)
+    ]
+    averaged = keras.layers.Average(name="logits")(logits) if heads > 1 else logits[0]
+    return keras.Model(inputs, keras.layers.Softmax(name="scores")(averaged), name="whisper_head")
 
 
-def build_pooled_head(size: int, hidden: int, dropout: float) -> Any:
-    """The same head from the pooled features (`encoder.pooled`) on: what trains (the pooling is fixed, so
-    it is done once, and an epoch takes seconds)."""
-    import keras
+@dataclass
+class DenseHead:
+    """One head on the pooled encoder features: ``relu(x @ w1 + b1) @ w2 + b2`` are its logits."""
 
-    inputs = keras.Input((size,), name="pooled")
-    return keras.Model(inputs, _dense_layers(inputs, hidden, dropout), name="whisper_pooled_head")
+    w1: npt.NDArray[np.float32]
+    b1: npt.NDArray[np.float32]
+    w2: npt.NDArray[np.float32]
+    b2: npt.NDArray[np.float32]
+
+    def logits(self, x: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        return np.asarray(np.maximum(x @ self.w1 + self.b1, 0) @ self.w2 + self.b2, np.float32)
+
+    def copy(self) -> DenseHead:
+        return DenseHead(self.w1.copy(), self.b1.copy(), self.w2.copy(), self.b2.copy())
 
 
-def _dense_layers(x: Any, hidden: int, dropout: float) -> Any:
-    import keras
+def train_dense_head(
+    x: npt.NDArray[np.float32],
+    y: npt.NDArray[np.int64],
+    weights: npt.NDArray[np.float32],
+    settings: WhisperTrainSettings,
+    seed: int,
+) -> Iterator[tuple[int, DenseHead, float]]:
+    """Train one head on the pooled features, yielding (epoch, head, mean training loss) after each epoch.
 
-    x = keras.layers.Dropout(dropout / 2, name="drop_in")(x)
-    x = keras.layers.Dense(hidden, activation="relu", name="hidden")(x)
-    x = keras.layers.Dropout(dropout, name="drop")(x)
-    logits = keras.layers.Dense(len(LABELS), name="logits")(x)
-    return keras.layers.Softmax(name="scores")(logits)
+    Adam (Keras' defaults), the step size cosine-decayed to 5 % over the run, Glorot-uniform weights,
+    dropout/2 on the input and dropout on the hidden layer, sample-weighted cross-entropy; with
+    ``settings.mixup`` each batch is mixed with itself shuffled (Beta(mixup, mixup) proportions, labels
+    and weights mixed alike). numpy, because a Keras epoch costs 5 times the arithmetic on a busy 2-core
+    machine and an ensemble trains several heads."""
+    classes = len(LABELS)
+    rng = np.random.default_rng([seed, 23])
+
+    def glorot(fan_in: int, fan_out: int) -> npt.NDArray[np.float32]:
+        limit = np.sqrt(6 / (fan_in + fan_out))
+        return rng.uniform(-limit, limit, (fan_in, fan_out)).astype(np.float32)
+
+    head = DenseHead(
+        glorot(x.shape[1], settings.hidden),
+        np.zeros(settings.hidden, np.float32),
+        glorot(settings.hidden, classes),
+        np.zeros(classes, np.float32),
+    )
+    params = [head.w1, head.b1, head.w2, head.b2]
+    first = [np.zeros_like(p) for p in params]
+    second = [np.zeros_like(p) for p in params]
+    targets = np.eye(classes, dtype=np.float32)
+    keep_in, keep = np.float32(1 - settings.dropout / 2), np.float32(1 - settings.dropout)
+    total = settings.epochs * int(np.ceil(len(y) / settings.batch_size))
+    step = 0
+    for epoch in range(1, settings.epochs + 1):
+        order = rng.permutation(len(y))
+        losses: list[float] = []
+        for begin in range(0, len(y), settings.batch_size):
+            batch = order[begin : begin + settings.batch_size]
+            xb, tb, wb = x[batch], targets[y[batch]], weights[batch]
+            if settings.mixup > 0:
+                share = rng.beta(settings.mixup, settings.mixup, (len(batch), 1)).astype(np.float32)
+                pair = rng.permutation(len(batch))
+                xb = share * xb + (1 - share) * xb[pair]
+                tb = share * tb + (1 - share) * tb[pair]
+                wb = share[:, 0] * wb + (1 - share[:, 0]) * wb[pair]
+            xd = xb * ((rng.random(xb.shape, dtype=np.float32) < keep_in) / keep_in)
+            pre = xd @ head.w1 + head.b1
+            mask = (rng.random(pre.shape, dtype=np.float32) < keep) / keep
+            hd = np.maximum(pre, 0) * mask
+            z = hd @ head.w2 + head.b2
+            z -= z.max(axis=1, keepdims=True)
+            probs = np.exp(z)
+            probs /= probs.sum(axis=1, keepdims=True)
+            losses.append(float(np.sum(wb * -np.sum(tb * np.log(np.maximum(probs, 1e-7)), 1)) / len(batch)))
+            dz = (probs - tb) * (wb / len(batch))[:, None]
+            dh = (dz @ head.w2.T) * mask * (pre > 0)
+            grads = (xd.T @ dh, dh.sum(0), hd.T @ dz, dz.sum(0))
+            step += 1
+            rate = settings.learning_rate * (0.05 + 0.475 * (1 + np.cos(np.pi * min(step, total) / total)))
+            fix1, fix2 = 1 - 0.9**step, 1 - 0.999**step
+            for param, grad, m, v in zip(params, grads, first, second, strict=True):
+                m *= 0.9
+                m += 0.1 * grad
+                v *= 0.999
+                v += 0.001 * grad * grad
+                param -= (rate * (m / fix1) / (np.sqrt(v / fix2) + 1e-7)).astype(np.float32)
+        yield epoch, head, float(np.mean(losses))
 
 
 def pool_all(x: npt.NDArray[np.float16], chunk: int = 2000) -> npt.NDArray[np.float32]:
@@ -489,86 +602,116 @@ def calibrated(
     return chosen_bias
 
 
-def fit_head(
-    train_set: EncodedSet, val_set: EncodedSet, settings: WhisperTrainSettings, started: float
-) -> tuple[Any, dict[str, list[float]], float]:
-    """Train the head; keep the epoch best at calibrated speaker-balanced validation accuracy; write the
-    unknown bias into the last layer. Returns (head, history, unknown bias)."""
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    import keras
-    import tensorflow as tf
+def _softmax(logits: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    shifted = np.exp(logits - logits.max(axis=1, keepdims=True))
+    return np.asarray(shifted / shifted.sum(axis=1, keepdims=True), np.float32)
 
-    keras.utils.set_random_seed(settings.seed)
-    tf.config.experimental.enable_op_determinism()
-    steps, width = train_set.x.shape[1], train_set.x.shape[2]
-    head = build_pooled_head(2 * width, settings.hidden, settings.dropout)
-    steps_total = settings.epochs * int(np.ceil(len(train_set.y) / settings.batch_size))
-    schedule = keras.optimizers.schedules.CosineDecay(settings.learning_rate, steps_total, alpha=0.05)
-    head.compile(optimizer=keras.optimizers.Adam(schedule), loss="sparse_categorical_crossentropy")
-    weights = _class_weights(train_set.y)
+
+@dataclass
+class _HeadJob:
+    x: npt.NDArray[np.float32]
+    y: npt.NDArray[np.int64]
+    weights: npt.NDArray[np.float32]
+    val_x: npt.NDArray[np.float32]
+    val_set: EncodedSet
+    settings: WhisperTrainSettings
+    started: float
+
+
+_HEAD_JOB: _HeadJob | None = None
+
+
+def _fit_one_head(index: int) -> tuple[DenseHead, dict[str, list[float]]]:
+    """Head ``index`` of the ensemble (seed ``settings.seed + index``), its epoch best at calibrated
+    speaker-balanced validation accuracy; in a worker process, so it reads the job from a fork."""
+    job = _HEAD_JOB
+    assert job is not None
+    settings, val_set = job.settings, job.val_set
+    val_weights = evaluate.speaker_weights(val_set.y, val_set.speakers)
+    every = max(1, len(job.x) // 4000)
     history: dict[str, list[float]] = {
         k: [] for k in ("loss", "accuracy", "val_loss", "val_accuracy", "val_balanced_accuracy")
     }
-    x = pool_all(train_set.x)
-    val_x = pool_all(val_set.x)
-    best: tuple[float, Any, int, float] = (-1.0, head.get_weights(), 0, 0.0)
-    for epoch in range(1, settings.epochs + 1):
-        t0 = time.monotonic()
-        result = head.fit(
-            x,
-            train_set.y,
-            sample_weight=weights,
-            batch_size=settings.batch_size,
-            epochs=1,
-            shuffle=True,
-            verbose=0,
-        )
-        probs = head.predict(val_x, batch_size=512, verbose=0)
-        train_probs = head.predict(x[:: max(1, len(x) // 4000)], batch_size=512, verbose=0)
-        val_loss = float(np.mean(-np.log(np.maximum(probs[np.arange(len(val_set.y)), val_set.y], 1e-7))))
-        accuracy, accepted = balanced_with(
-            evaluate.speaker_weights(val_set.y, val_set.speakers), val_set.y, evaluate.decide(probs)
-        )
-        plain = {"balanced_accuracy": accuracy, "unknown_accepted": accepted}
+    best: tuple[float, DenseHead | None, int, float] = (-1.0, None, 0, 0.0)
+    for epoch, head, loss in train_dense_head(job.x, job.y, job.weights, settings, settings.seed + index):
+        probs = _softmax(head.logits(job.val_x))
+        accuracy, accepted = balanced_with(val_weights, val_set.y, evaluate.decide(probs))
         bias, scores = calibrated(probs, val_set, settings.threshold, settings.unknown_accepted_target)
-        history["loss"].append(float(result.history["loss"][-1]))
+        history["loss"].append(loss)
         history["accuracy"].append(
-            float(np.mean(np.argmax(train_probs, 1) == train_set.y[:: max(1, len(x) // 4000)]))
+            float(np.mean(np.argmax(head.logits(job.x[::every]), 1) == job.y[::every]))
         )
-        history["val_loss"].append(val_loss)
+        history["val_loss"].append(
+            float(np.mean(-np.log(np.maximum(probs[np.arange(len(val_set.y)), val_set.y], 1e-7))))
+        )
         history["val_accuracy"].append(float(np.mean(np.argmax(probs, 1) == val_set.y)))
-        history["val_balanced_accuracy"].append(plain["balanced_accuracy"])
+        history["val_balanced_accuracy"].append(accuracy)
         marker = ""
         if scores["balanced_accuracy"] > best[0]:
-            best = (scores["balanced_accuracy"], head.get_weights(), epoch, bias)
+            best = (scores["balanced_accuracy"], head.copy(), epoch, bias)
             marker = " *"
         print(
-            f"epoch {epoch:3d}/{settings.epochs}  loss {history['loss'][-1]:.4f}  val_loss {val_loss:.4f}"
-            f"  val speaker-balanced {plain['balanced_accuracy']:.4f}"
-            f" (unknown accepted {plain['unknown_accepted']:.4f}); at {settings.threshold:g} with bias"
-            f" {bias:.2f}: {scores['balanced_accuracy']:.4f} / {scores['unknown_accepted']:.4f}"
-            f"  {time.monotonic() - t0:.0f} s{marker}",
+            f"head {index + 1}/{settings.heads} epoch {epoch:3d}/{settings.epochs}  loss {loss:.4f}"
+            f"  val_loss {history['val_loss'][-1]:.4f}  val speaker-balanced {accuracy:.4f} (unknown"
+            f" accepted {accepted:.4f}); at {settings.threshold:g} with bias {bias:.2f}:"
+            f" {scores['balanced_accuracy']:.4f} / {scores['unknown_accepted']:.4f}{marker}",
             flush=True,
         )
-        if (time.monotonic() - started) / 60 > settings.max_minutes:
-            print(f"time box: stopping after {settings.max_minutes} minutes", flush=True)
+        if (time.monotonic() - job.started) / 60 > settings.max_minutes:
+            print(f"time box: head {index + 1} stops after {settings.max_minutes} minutes", flush=True)
             break
-    score, best_weights, best_epoch, bias = best
-    head.set_weights(best_weights)
-    shipped = build_head(steps, width, settings.hidden, settings.dropout)
-    for name in ("hidden", "logits"):
-        shipped.get_layer(name).set_weights(head.get_layer(name).get_weights())
-    head = shipped
-    layer = head.get_layer("logits")
-    kernel, offsets = layer.get_weights()
-    offsets[LABELS.index("unknown")] += bias
-    layer.set_weights([kernel, offsets])
+    assert best[1] is not None
+    print(f"head {index + 1}: kept epoch {best[2]} ({best[0]:.4f} with bias {best[3]:.2f})", flush=True)
+    return best[1], history
+
+
+def fit_head(
+    train_set: EncodedSet, val_set: EncodedSet, settings: WhisperTrainSettings, started: float
+) -> tuple[Any, dict[str, list[float]], float]:
+    """Train ``settings.heads`` heads (seeds ``seed``, ``seed + 1``, ...); keep each one's epoch best at
+    calibrated speaker-balanced accuracy on ``val_set`` (the clean validation windows, or clean and noisy
+    together); average their logits and choose the unknown bias for the average on ``val_set``; write it
+    into each head's last layer. Returns (the Keras ensemble head, per-epoch history averaged over the
+    heads, unknown bias)."""
+    global _HEAD_JOB
+    x = pool_all(train_set.x)
+    val_x = pool_all(val_set.x)
+    weights = _class_weights(train_set.y)
+    weights[train_set.y == LABELS.index("unknown")] *= settings.unknown_weight
+    _HEAD_JOB = _HeadJob(x, train_set.y, weights, val_x, val_set, settings, started)
+    indices = list(range(settings.heads))
+    if settings.heads > 1 and settings.processes > 1:
+        import multiprocessing
+
+        # One process per head: the heads are independent, and on a shared machine the ensemble then
+        # trains in about the time of one head.
+        with multiprocessing.get_context("fork").Pool(settings.heads) as pool:
+            fitted = pool.map(_fit_one_head, indices, chunksize=1)
+    else:
+        fitted = [_fit_one_head(index) for index in indices]
+    _HEAD_JOB = None
+    kept = [head for head, _ in fitted]
+    histories = [history for _, history in fitted]
+    averaged = np.mean([head.logits(val_x) for head in kept], axis=0)
+    bias, scores = calibrated(
+        _softmax(averaged), val_set, settings.threshold, settings.unknown_accepted_target
+    )
     print(
-        f"kept epoch {best_epoch}: unknown bias {bias:.2f}, calibrated validation speaker-balanced accuracy"
-        f" {score:.4f} at threshold {settings.threshold:g}",
+        f"{len(kept)} heads averaged: unknown bias {bias:.2f}, calibrated validation speaker-balanced"
+        f" accuracy {scores['balanced_accuracy']:.4f} / unknown accepted {scores['unknown_accepted']:.4f}"
+        f" at threshold {settings.threshold:g}",
         flush=True,
     )
-    return head, history, bias
+    shipped = build_head(train_set.x.shape[1], train_set.x.shape[2], settings.hidden, len(kept))
+    unknown = LABELS.index("unknown")
+    for index, head in enumerate(kept):
+        offsets = head.b2.copy()
+        offsets[unknown] += bias  # the mean of the heads' logits moves by the same bias
+        shipped.get_layer(f"hidden_{index}").set_weights([head.w1, head.b1])
+        shipped.get_layer(f"logits_{index}").set_weights([head.w2, offsets])
+    length = min(len(h["loss"]) for h in histories)
+    history = {k: [float(np.mean([h[k][i] for h in histories])) for i in range(length)] for k in histories[0]}
+    return shipped, history, bias
 
 
 # ------------------------------------------------------------------------------------------------ report
@@ -588,7 +731,10 @@ def _sidecar(
         "format": SIDECAR_FORMAT,
         "handd_version": __version__,
         "architecture": "whisper",
-        "description": "Whisper tiny.en encoder (pretrained, frozen) + mean/max pooling + dense head",
+        "description": (
+            f"Whisper tiny.en encoder (pretrained, frozen) + mean/max pooling + {settings.heads} dense heads"
+            " (logits averaged)"
+        ),
         "labels": list(LABELS),
         "feature": PARAMS.to_dict(),
         "quantization": settings.quantization,
