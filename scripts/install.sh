@@ -247,6 +247,11 @@ install_data() {
     else
         say "warning: no models/*.tflite in $src (make model); the daemon will not start without one"
     fi
+    # The trigger's Silero VAD (trigger.vad: silero; handd/listen/vad.py looks here when installed).
+    local onnx
+    for onnx in "$src"/models/*.onnx "$src"/models/*.LICENSE; do
+        [ -f "$onnx" ] && install -m 0644 "$onnx" "$destdir$share/models/"
+    done
     [ -f "$src/docs/INSTALL.md" ] && install -m 0644 "$src/docs/INSTALL.md" "$destdir$prefix/share/doc/handd/"
     return 0
 }

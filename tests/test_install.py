@@ -120,6 +120,10 @@ def test_install_reinstall_and_uninstall_into_destdir(tmp_path: Path) -> None:
         bank = model.with_suffix(".bank.npz")
         if bank.exists():
             assert (venv / "share" / "handd" / "models" / bank.name).read_bytes() == bank.read_bytes()
+    # the trigger's Silero VAD model, where the installed package looks for it (vad.silero_model: the
+    # venv's share/handd/models, since no models/ sits beside an installed package; test_trigger checks it)
+    for onnx in (REPO / "models").glob("*.onnx"):
+        assert (venv / "share" / "handd" / "models" / onnx.name).read_bytes() == onnx.read_bytes()
     if (REPO / "docs" / "INSTALL.md").exists():
         assert (venv / "share" / "doc" / "handd" / "INSTALL.md").exists()
 

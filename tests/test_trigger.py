@@ -4,6 +4,7 @@ window placement, latency in audio time, min/max speech, settings errors."""
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 from handd.errors import ConfigError
+from handd.listen import vad as vads
 from handd.listen import wavfile
 from handd.listen.trigger import Trigger, TriggerSettings, Window
 from handd.settings import build
@@ -399,6 +401,17 @@ def test_vad_settings_are_checked() -> None:
         build(TriggerSettings, {"vad": "loudness"}, "trigger")
     with pytest.raises(ConfigError, match=r"trigger\.frame_ms"):
         build(TriggerSettings, {"vad": "webrtc", "frame_ms": 12.5}, "trigger")
+
+
+def test_an_installed_handd_finds_the_silero_model_in_its_share(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Installed, the package sits in the venv's site-packages with no models/ beside it: `make install`
+    puts the ONNX model in <venv>/share/handd/models/, and that is where the detector looks."""
+    assert vads.silero_model() == vads.SILERO_MODEL  # a checkout
+    monkeypatch.setattr(vads, "SILERO_MODEL", tmp_path / "site-packages" / "models" / vads.SILERO_NAME)
+    monkeypatch.setattr(sys, "prefix", str(tmp_path / "opt" / "handd"))
+    assert vads.silero_model() == tmp_path / "opt" / "handd" / "share" / "handd" / "models" / vads.SILERO_NAME
 
 
 def test_the_window_is_as_long_as_the_model_asks() -> None:

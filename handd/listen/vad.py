@@ -18,6 +18,7 @@ made, so the daemon needs them only when the config asks for them (the ``vad`` e
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -29,9 +30,22 @@ from handd.listen.features import SAMPLE_RATE
 
 Float64Array = npt.NDArray[np.float64]
 VADS: tuple[str, ...] = ("energy", "webrtc", "silero")
-SILERO_MODEL = Path(__file__).resolve().parent.parent.parent / "models" / "silero_vad_16k_op15.onnx"
+SILERO_NAME = "silero_vad_16k_op15.onnx"
 """Silero VAD v6's 16 kHz ONNX model, copied unchanged from the ``silero-vad`` 6.3 wheel (MIT licence,
 ``models/silero_vad.LICENSE``)."""
+SILERO_MODEL = Path(__file__).resolve().parents[2] / "models" / SILERO_NAME
+"""Where it is in a checkout."""
+
+
+def silero_model() -> Path:
+    """The Silero model: the checkout's ``models/``, else where `make install` puts the models.
+
+    An installed handd is a venv (``/opt/handd``) whose ``share/handd/models/`` holds them
+    (scripts/install.sh), so the package's own directory has no ``models/`` beside it.
+    """
+    if SILERO_MODEL.is_file():
+        return SILERO_MODEL
+    return Path(sys.prefix) / "share" / "handd" / "models" / SILERO_NAME
 
 
 class FrameVad(Protocol):
@@ -68,7 +82,8 @@ class SileroVad:
     CHUNK = 512
     CONTEXT = 64
 
-    def __init__(self, threshold: float, model_path: Path = SILERO_MODEL) -> None:
+    def __init__(self, threshold: float, model_path: Path | None = None) -> None:
+        model_path = silero_model() if model_path is None else model_path
         try:
             import onnxruntime
         except ImportError as error:
