@@ -171,6 +171,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     train.add_argument("--max-minutes", type=float, default=30.0)
     train.add_argument(
+        "--teacher",
+        type=Path,
+        default=None,
+        metavar="MODEL",
+        help="kws/paper: distil this model (e.g. models/whisper.tflite): its softened scores on each "
+        "training clip join the loss",
+    )
+    train.add_argument(
         "--quantization",
         choices=("float32", "float16", "dynamic_int8"),
         default=None,

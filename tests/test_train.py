@@ -159,3 +159,79 @@ def test_noisy_windows_are_fixed_draws_over_the_background(toy_folder: Path, tmp
     # The same windows as `handd eval clips --noisy` scores (augment.noisy_window, seed 0, clip index).
     window = augment.noisy_window(wavfile.one_second(wavfile.read(clips[1].path)), noise, 0, 1)
     assert np.allclose(features.compute(window, params), noisy.x[1], rtol=2e-3, atol=0.02)
+
+
+def test_soften_keeps_the_order_and_flattens() -> None:
+    probs = np.array([[0.9, 0.05, 0.03, 0.01, 0.004, 0.003, 0.002, 0.0005, 0.0005]], np.float32)
+    assert np.allclose(train.soften(probs, 1.0), probs / probs.sum(), atol=1e-6)
+    soft = train.soften(probs, 3.0)
+    assert np.isclose(soft.sum(), 1.0) and list(np.argsort(soft[0])) == list(np.argsort(probs[0]))
+    assert soft[0, 0] < 0.9 and soft[0, 1] > 0.05, "a temperature moves weight to the runners-up"
+    zero = np.zeros((1, len(LABELS)), np.float32)
+    zero[0, 3] = 1.0
+    assert np.isfinite(train.soften(zero, 3.0)).all() and train.soften(zero, 3.0)[0].argmax() == 3
+
+
+def test_distillation_loss_mixes_hard_labels_and_the_teacher() -> None:
+    from keras import ops
+
+    rng = np.random.default_rng(0)
+    logits = rng.standard_normal((6, len(LABELS))) * 2
+    student = (np.exp(logits) / np.exp(logits).sum(axis=1, keepdims=True)).astype(np.float32)
+    labels = rng.integers(0, len(LABELS), 6)
+    cross_entropy = -np.log(student[np.arange(6), labels])
+
+    def loss(weight: float, temperature: float, teacher: np.ndarray) -> np.ndarray:
+        target = np.concatenate([labels[:, None], train.soften(teacher, temperature)], axis=1)
+        fn = train.distillation_loss(weight, temperature)
+        return np.asarray(ops.convert_to_numpy(fn(target.astype(np.float32), student)))
+
+    other = rng.permutation(student, axis=1)
+    assert np.allclose(loss(0.0, 3.0, other), cross_entropy, rtol=1e-5), "weight 0: the hard labels alone"
+    # Weight 1, the teacher saying what the student says: nothing to learn, whatever the hard label.
+    assert np.allclose(loss(1.0, 3.0, student), 0.0, atol=1e-5)
+    away = loss(1.0, 3.0, other)
+    assert (away > 0.01).all(), "a teacher that disagrees costs"
+    # Hinton's T^2: at T 1 the soft term is the KL divergence itself.
+    teacher = train.soften(other, 1.0)
+    kl = (teacher * (np.log(teacher) - np.log(student))).sum(axis=1)
+    assert np.allclose(loss(1.0, 1.0, other), kl, rtol=1e-4, atol=1e-6)
+    assert np.allclose(loss(0.5, 1.0, other), 0.5 * cross_entropy + 0.5 * kl, rtol=1e-4, atol=1e-6)
+
+
+def test_distilled_training_caches_the_teacher_and_records_it(
+    toy_folder: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from handd.learn import data
+    from handd.listen.classifier import sha256_of
+
+    # Any handd model can teach; the shipped kws model is small and reads a 1 s window.
+    teacher_path = Path(__file__).resolve().parents[1] / "models" / "kws.tflite"
+    clips = data.load_folder(toy_folder).select("train")
+    cache = tmp_path / "cache"
+    probs, info = train.teacher_scores(clips, teacher_path, cache, processes=1)
+    assert probs.shape == (len(clips), len(LABELS)) and np.allclose(probs.sum(axis=1), 1.0, atol=0.05)
+    assert info["sha256"] == sha256_of(teacher_path) and info["window_samples"] == 16000
+    teacher = Classifier.load(teacher_path)
+    window = wavfile.one_second(wavfile.read(clips[4].path), teacher.window_samples)
+    assert np.allclose(probs[4], teacher.scores(features.compute(window, teacher.params)))
+
+    def not_again(path: Path) -> np.ndarray:
+        raise AssertionError("the teacher's scores must come from the cache")
+
+    monkeypatch.setattr(train, "_teacher_scores_of", not_again)
+    again, _ = train.teacher_scores(clips, teacher_path, cache, processes=1)
+    assert np.array_equal(again, probs)
+
+    out = tmp_path / "student.tflite"
+    settings = train.quick_settings(
+        epochs=1, copies=1, batch_size=16, synth=False, processes=1, representative=20,
+        teacher=str(teacher_path), temperature=2.0,
+    )  # fmt: skip
+    result = train.run(toy_folder, out, settings, cache)
+    recorded = json.loads(out.with_suffix(".json").read_text())["training"]
+    assert (
+        recorded["teacher"] == info
+        and recorded["temperature"] == 2.0 == result.sidecar["training"]["temperature"]
+    )
+    Classifier.load(out)

@@ -12,6 +12,9 @@
 3. Adam on class-weighted cross-entropy, SpecAugment masks drawn anew each epoch, early stopping on the
    calibrated balanced accuracy of the clean validation windows (best weights kept), one progress line per
    epoch; the unknown bias is chosen on the same windows.
+   With ``--teacher MODEL`` (Hinton's knowledge distillation) the loss mixes the hard labels with the
+   teacher's temperature-softened scores on each training clip (`teacher_scores`: the teacher's own window
+   of the clip, computed once and cached; `distillation_loss`).
 4. Full-integer int8 export (int8 input and output) with a representative set of training features; the
    sidecar is written, the model is loaded back through `Classifier.load` and scored float vs int8 on val
    and test; the report (markdown, confusion matrices, training curves) goes beside the model.
@@ -74,6 +77,15 @@ class TrainSettings:
         min=0,
         max=1,
     )
+    teacher: str = setting(
+        "", "a model whose scores on each training clip teach this one (knowledge distillation); '': none"
+    )
+    distill_weight: float = setting(
+        0.7, "share of the loss from the teacher's softened scores (the rest: the hard labels)", min=0, max=1
+    )
+    temperature: float = setting(
+        3.0, "divides the teacher's and the student's log-probabilities in the distillation term", min=1
+    )
 
 
 @dataclass
@@ -85,6 +97,8 @@ class FeatureSet:
     sources: list[str]
     speakers: list[str]
     """(n,) who said each clip (the speaker-balanced figures count people, `evaluate.speaker_balanced`)."""
+    soft: npt.NDArray[np.float32] | None = None
+    """(n, labels) the teacher's softened scores (`soften`), when a teacher teaches."""
 
 
 @dataclass
@@ -101,12 +115,17 @@ def main(args: argparse.Namespace) -> int:
     if args.arch == "whisper":
         from handd.learn import train_whisper
 
+        if getattr(args, "teacher", None):
+            print("handd train: --teacher is for the kws and paper models", file=sys.stderr)
+            return 2
+
         return train_whisper.main(args)
     settings = TrainSettings(
         arch=args.arch,
         seed=args.seed,
         synth=args.synth == "on",
         max_minutes=args.max_minutes,
+        teacher=str(args.teacher) if getattr(args, "teacher", None) else "",
         **({"epochs": args.epochs} if args.epochs else {}),
     )
     try:
@@ -156,6 +175,13 @@ def run(
         noisy["val"] = feature_set(val_clips, params, cache, settings, augment_cfg, noise, "noisy")
         noisy["test"] = feature_set(test_clips, params, cache, settings, augment_cfg, noise, "noisy")
     print(f"features ready in {time.monotonic() - started:.0f} s", flush=True)
+    teacher: dict[str, Any] | None = None
+    if settings.teacher:
+        probs, teacher = teacher_scores(
+            train_clips + synthetic, Path(settings.teacher), cache, settings.processes
+        )
+        train_set.soft = soften(np.repeat(probs, settings.copies, axis=0), settings.temperature)
+        print(f"teacher scores ready in {time.monotonic() - started:.0f} s", flush=True)
 
     # The epoch and the unknown bias are chosen on the clean validation windows. (Choosing them on the clean
     # and the noisy ones together, with training noise at the stream's 5-30 dB, was measured worse on the
@@ -182,6 +208,7 @@ def run(
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "training": {
             **asdict(settings),
+            "teacher": teacher,
             "unknown_bias": unknown_bias,
             "epochs_run": len(history["loss"]),
             "minutes": round((time.monotonic() - started) / 60, 1),
@@ -339,6 +366,118 @@ def spec_augment_batch(
     return np.where(mask, fill, out).astype(np.float32)
 
 
+# ----------------------------------------------------------------------------------------------- teacher
+
+
+def teacher_scores(
+    clips: Sequence[Clip], teacher_path: Path, cache: Path, processes: int = 1
+) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
+    """The teacher's class probabilities on each of ``clips`` (its own window of the clip: the loudest one of
+    the length its sidecar asks for, as `handd classify` takes it; 1.5 s for the encoder model), and what
+    the student's sidecar records of the teacher (file, sha256, architecture, window).
+
+    One row per clip, shared by the clip's augmented copies. Cached under ``cache/teacher`` keyed by the
+    teacher's sha256 and the clips, so a rerun (another student setting, another seed) costs nothing.
+    """
+    from handd.errors import ModelError
+
+    try:
+        teacher = Classifier.load(teacher_path)
+    except ModelError as error:
+        raise TrainingError(f"teacher: {error}") from error
+    info: dict[str, Any] = {
+        "file": str(teacher_path),
+        "sha256": teacher.sha256,
+        "architecture": teacher.sidecar.get("architecture"),
+        "feature": teacher.params.kind,
+        "window_samples": teacher.window_samples,
+        "scores_on": "each training clip's own window (the loudest of the teacher's length), shared by its "
+        "augmented copies",
+    }
+    key = _cache_key(clips, teacher.params, {"teacher_sha256": teacher.sha256}, 1, 0)
+    path = cache / "teacher" / f"{key}.npz"
+    if path.is_file():
+        return np.load(path)["probs"].astype(np.float32), info
+    print(
+        f"teacher {teacher_path}: scoring {len(clips)} training clips (cached in {path.parent})", flush=True
+    )
+    jobs = [clip.path for clip in clips]
+    probs = np.zeros((len(clips), len(LABELS)), np.float32)
+    global _TEACHER
+    if processes > 1 and len(jobs) > 50:
+        import multiprocessing
+
+        # Each worker loads its own interpreter (a LiteRT interpreter is not shared across processes).
+        _TEACHER = None
+        with multiprocessing.get_context("fork").Pool(
+            processes, initializer=_load_teacher, initargs=(teacher_path,)
+        ) as pool:
+            for i, row in enumerate(pool.imap(_teacher_scores_of, jobs, chunksize=32)):
+                probs[i] = row
+    else:
+        _TEACHER = teacher
+        for i, job in enumerate(jobs):
+            probs[i] = _teacher_scores_of(job)
+    _TEACHER = None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path.with_suffix(".part.npz"), probs=probs)
+    path.with_suffix(".part.npz").replace(path)
+    return probs, info
+
+
+_TEACHER: Classifier | None = None
+
+
+def _load_teacher(path: Path) -> None:
+    global _TEACHER
+    _TEACHER = Classifier.load(path)
+
+
+def _teacher_scores_of(path: Path) -> npt.NDArray[np.float32]:
+    assert _TEACHER is not None
+    try:
+        samples = wavfile.read(path)
+    except AudioError as error:
+        raise TrainingError(str(error)) from error
+    window = wavfile.one_second(samples, _TEACHER.window_samples)
+    probs: npt.NDArray[np.float32] = _TEACHER.scores(features.compute(window, _TEACHER.params))
+    return probs
+
+
+def soften(probs: npt.NDArray[np.float32], temperature: float) -> npt.NDArray[np.float32]:
+    """``probs`` at a temperature: softmax(log(probs) / T) (the teacher's logits up to a constant)."""
+    logits = np.log(np.maximum(probs.astype(np.float64), 1e-12)) / temperature
+    logits -= logits.max(axis=1, keepdims=True)
+    exp = np.exp(logits)
+    softened: npt.NDArray[np.float32] = (exp / exp.sum(axis=1, keepdims=True)).astype(np.float32)
+    return softened
+
+
+def distillation_loss(weight: float, temperature: float) -> Any:
+    """Hinton's loss on a softmax output: ``(1 - weight)`` x cross-entropy on the hard label plus ``weight``
+    x T^2 x KL(teacher_T || student_T), the student softened as the teacher was (`soften`). The T^2 keeps
+    the soft term's gradients at the hard term's scale. ``y_true`` is (n, 1 + labels): the label index,
+    then the teacher's softened scores."""
+    from keras import ops
+
+    def loss(y_true: Any, y_pred: Any) -> Any:
+        hard = ops.cast(y_true[:, 0], "int32")
+        soft = y_true[:, 1:]
+        log_p = ops.log(ops.clip(y_pred, 1e-7, 1.0))
+        cross_entropy = -ops.sum(ops.one_hot(hard, len(LABELS)) * log_p, axis=-1)
+        log_student = ops.log_softmax(log_p / temperature, axis=-1)
+        kl = ops.sum(soft * (ops.log(ops.clip(soft, 1e-12, 1.0)) - log_student), axis=-1)
+        return (1.0 - weight) * cross_entropy + weight * temperature**2 * kl
+
+    return loss
+
+
+def _hard_accuracy(y_true: Any, y_pred: Any) -> Any:
+    from keras import ops
+
+    return ops.cast(ops.equal(ops.argmax(y_pred, axis=-1), ops.cast(y_true[:, 0], "int64")), "float32")
+
+
 # ------------------------------------------------------------------------------------------------ models
 
 
@@ -479,11 +618,21 @@ def fit(
     model = build_model(settings.arch, params.shape, mean, std)
     steps = settings.epochs * int(np.ceil(len(train_set.y) / settings.batch_size))
     schedule = keras.optimizers.schedules.CosineDecay(settings.learning_rate, steps, alpha=0.05)
-    model.compile(
-        optimizer=keras.optimizers.Adam(schedule),
-        loss="sparse_categorical_crossentropy",
-        metrics=["accuracy"],
-    )
+    targets: npt.NDArray[Any] = train_set.y
+    if train_set.soft is not None:
+        # The label and the teacher's softened scores travel together as the target of each window.
+        targets = np.concatenate([train_set.y[:, None].astype(np.float32), train_set.soft], axis=1)
+        model.compile(
+            optimizer=keras.optimizers.Adam(schedule),
+            loss=distillation_loss(settings.distill_weight, settings.temperature),
+            metrics=[keras.metrics.MeanMetricWrapper(_hard_accuracy, name="accuracy")],
+        )
+    else:
+        model.compile(
+            optimizer=keras.optimizers.Adam(schedule),
+            loss="sparse_categorical_crossentropy",
+            metrics=["accuracy"],
+        )
     weights = _class_weights(train_set.y)
     sample_weight = np.array([weights[int(label)] for label in train_set.y], np.float32)
     rng = np.random.default_rng(settings.seed)
@@ -501,7 +650,7 @@ def fit(
             x = spec_augment_batch(x, rng, max_freq=max(1, rows // 8), max_time=max(1, cols // 8))
         result = model.fit(
             x[..., None],
-            train_set.y,
+            targets,
             sample_weight=sample_weight,
             batch_size=settings.batch_size,
             epochs=1,
