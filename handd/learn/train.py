@@ -176,17 +176,22 @@ def run(
         noisy["test"] = feature_set(test_clips, params, cache, settings, augment_cfg, noise, "noisy")
     print(f"features ready in {time.monotonic() - started:.0f} s", flush=True)
     teacher: dict[str, Any] | None = None
+    fit_started = started
     if settings.teacher:
+        t0 = time.monotonic()
         probs, teacher = teacher_scores(
             train_clips + synthetic, Path(settings.teacher), cache, settings.processes
         )
         train_set.soft = soften(np.repeat(probs, settings.copies, axis=0), settings.temperature)
-        print(f"teacher scores ready in {time.monotonic() - started:.0f} s", flush=True)
+        # The teacher's scores are a one-time cost (cached): left out of the time box, so a first distilled
+        # run trains as long as its reruns (the encoder teacher took 24 minutes on a loaded machine here).
+        fit_started += time.monotonic() - t0
+        print(f"teacher scores ready in {time.monotonic() - t0:.0f} s", flush=True)
 
     # The epoch and the unknown bias are chosen on the clean validation windows. (Choosing them on the clean
     # and the noisy ones together, with training noise at the stream's 5-30 dB, was measured worse on the
     # validation stream: docs/MODEL.md.) The noisy windows are reported: what the daemon hears in a room.
-    model, history = fit(train_set, val_set, params, settings, started)
+    model, history = fit(train_set, val_set, params, settings, fit_started)
     unknown_bias = calibrate_unknown(model, val_set, settings.unknown_accepted_target)
     out.parent.mkdir(parents=True, exist_ok=True)
     keras_path = cache / "keras" / f"{out.stem}-{settings.arch}-seed{settings.seed}.keras"
