@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -149,3 +150,28 @@ def test_ensemble_graph_averages_the_heads_logits_with_the_bias() -> None:
     expected = np.exp(mean - mean.max(1, keepdims=True))
     expected /= expected.sum(1, keepdims=True)
     np.testing.assert_allclose(shipped.predict(encoded, verbose=0), expected, atol=1e-5)
+
+
+def test_fit_head_is_the_same_in_one_process_or_one_per_head() -> None:
+    """The ensemble's heads are seeded by their index, not by the worker that trains them."""
+    rng = np.random.default_rng(5)
+    centres = rng.standard_normal((len(LABELS), 6)).astype(np.float32) * 2
+
+    def encoded(n: int, seed: int) -> train_whisper.EncodedSet:
+        draw = np.random.default_rng(seed)
+        y = draw.integers(0, len(LABELS), n).astype(np.int64)
+        x = centres[y][:, None, :] + draw.standard_normal((n, 4, 6)).astype(np.float32)
+        speakers = [f"s{i % 7}" for i in range(n)]
+        return train_whisper.EncodedSet(x.astype(np.float16), y, ["toy"] * n, speakers)
+
+    train, val = encoded(400, 0), encoded(120, 1)
+    outputs = []
+    for processes in (1, 2):
+        settings = train_whisper.WhisperTrainSettings(
+            epochs=3, batch_size=64, hidden=8, heads=2, processes=processes
+        )
+        head, history, bias = train_whisper.fit_head(train, val, settings, time.monotonic())
+        assert len(history["loss"]) == 3 and head.get_layer("logits_1") is not None
+        outputs.append((head.predict(val.x.astype(np.float32), verbose=0), bias))
+    np.testing.assert_allclose(outputs[0][0], outputs[1][0], atol=1e-6)
+    assert outputs[0][1] == outputs[1][1]
