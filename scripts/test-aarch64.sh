@@ -10,19 +10,24 @@
 #    inside the chroot too); mounted and registered here when missing;
 # 3. the root: Debian 12 arm64 (Python 3.11), made once with debootstrap from Debian's packages and cached in
 #    $HANDD_AARCH64_CACHE (default /var/cache/handd-aarch64), outside the repository; pip's cache lives in the
-#    root, so a second run downloads and compiles nothing;
+#    root, so a reinstall compiles nothing (PyAudio's wheel, built once, is kept there);
 # 4. the checkout's files are copied into the root and `make install` runs there for real (as root, no
-#    DESTDIR: the handd user, /opt/handd, /etc/handd, the unit, the udev rule);
-# 5. smoke: `handd classify` on tests/data/*.wav with both shipped models, compared byte for byte with this
-#    machine's (x86-64) output, and a short `handd replay` whose command, gesture and dac records must equal
-#    x86-64's;
-# 6. full only: the not-slow test suite in a dev venv in the root (`.[dev]`), with the deselections below,
-#    and every shipped model loaded on the oldest supported TFLite runtime.
+#    DESTDIR: the handd user, /opt/handd, /etc/handd, the unit, the udev rule); a second run with the same
+#    install inputs (handd/, models/, etc/, systemd/, pyproject.toml, scripts/install.sh) keeps that install;
+# 5. smoke: `handd classify` on the fixture clips with every keyword model, the speaker encoder's embeddings
+#    and the Silero VAD's probabilities (the float32 models on four of the clips: emulated, they are slow),
+#    and a short `handd replay` of demo.wav with the int8 model, each
+#    compared with this machine's (x86-64) output (scripts/aarch64_models.py: byte for byte for the int8
+#    models, within a stated float tolerance for the float32 ones);
+# 6. full only: the documented test subset below in a dev venv in the root (the installed venv's packages
+#    and pytest).
 #
 # Environment: HANDD_AARCH64_CACHE (the cache folder), HANDD_AARCH64_MIRROR (the Debian mirror),
 # HANDD_AARCH64_HOST_PYTHON (the x86-64 interpreter for the reference output, default .venv/bin/python),
-# HANDD_AARCH64_CA (the CA bundle pip in the root trusts, default this machine's).
-# Each step prints its time; the summary goes to $HANDD_AARCH64_CACHE/last-run.txt too.
+# HANDD_AARCH64_CA (the CA bundle pip in the root trusts, default this machine's), HANDD_AARCH64_REINSTALL=1
+# (run `make install` in the root even when its inputs are unchanged).
+# Each step prints its start and its time; the summary goes to $HANDD_AARCH64_CACHE/last-run.txt too. A
+# failure is one line, `test-aarch64: FAILED in step "<step>": <what>`, naming the log to read.
 set -euo pipefail
 
 src="$(cd "$(dirname "$0")/.." && pwd)"
@@ -40,17 +45,34 @@ packages="python3,python3-venv,python3-dev,gcc,libc6-dev,make,portaudio19-dev,ca
 stamp="$root/.handd-packages-$(echo "$suite $packages" | sha256sum | cut -c1-12)"
 summary=()
 
+current_step="start"
+failed_reported=0
+
 say() { echo "test-aarch64: $*"; }
-die() { echo "test-aarch64: error: $*" >&2; exit 1; }
+# One line that names the step, then the exit (the EXIT trap stays quiet after it).
+die() {
+    echo "test-aarch64: FAILED in step \"$current_step\": $*" >&2
+    failed_reported=1
+    exit 1
+}
+# Whatever else stops the script (set -e, a signal) gets the same one line.
+on_exit() {
+    local status=$?
+    if [ "$status" -ne 0 ] && [ "$failed_reported" = 0 ]; then
+        echo "test-aarch64: FAILED in step \"$current_step\" (exit status $status)" >&2
+    fi
+}
+trap on_exit EXIT
 
 step() {
     local name="$1" started elapsed
     shift
-    say "== $name"
+    current_step="$name"
+    say "== $name ($(date -u +%H:%M:%S))"
     started=$(date +%s)
     "$@"
     elapsed=$(($(date +%s) - started))
-    summary+=("$(printf '%-34s %5d s' "$name" "$elapsed")")
+    summary+=("$(printf '%-40s %5d s' "$name" "$elapsed")")
     say "== $name: ${elapsed} s"
 }
 
@@ -182,34 +204,108 @@ copy_source() {
     fi
 }
 
-install_in_root() {
-    in_root /bin/sh -c 'cd /src && make install' >"$cache/install.log" 2>&1 \
-        || { tail -30 "$cache/install.log" >&2; die "make install failed in the arm64 root (log: $cache/install.log)"; }
-    grep -E '^install: ' "$cache/install.log" || true
-    in_root /opt/handd/bin/handd --version
+# What the installed code, config, unit and models are made of: a second run with the same files keeps the
+# installed /opt/handd (HANDD_AARCH64_REINSTALL=1 installs again anyway). The README and INSTALL.md that
+# `make install` also copies change nothing that runs, so they are left out.
+install_inputs() {
+    (cd "$root/src" && find Makefile pyproject.toml scripts/install.sh etc systemd handd models -type f \
+        ! -name '*.pyc' -print0 | LC_ALL=C sort -z | xargs -0 sha256sum) | sha256sum | cut -c1-16
 }
 
+install_in_root() {
+    local want stamp_file="$root/.handd-installed-from"
+    want="$(install_inputs)"
+    if [ "${HANDD_AARCH64_REINSTALL:-0}" != 1 ] && [ -x "$root/opt/handd/bin/handd" ] \
+        && [ "$(cat "$stamp_file" 2>/dev/null)" = "$want" ]; then
+        say "make install: cached (/opt/handd was installed from the same files; HANDD_AARCH64_REINSTALL=1 redoes it)"
+    else
+        rm -f "$stamp_file"
+        say "make install in the root (log: $cache/install.log)"
+        in_root /bin/sh -c 'cd /src && make install' >"$cache/install.log" 2>&1 \
+            || { tail -30 "$cache/install.log" >&2; die "make install failed in the arm64 root (log: $cache/install.log)"; }
+        grep -E '^install: ' "$cache/install.log" || true
+        echo "$want" >"$stamp_file"
+    fi
+    say "installed: $(in_root /opt/handd/bin/handd --version 2>&1), $(in_root /opt/handd/bin/python -c \
+        'import importlib.metadata as m; print(", ".join(p + " " + m.version(p) for p in ("numpy", "ai-edge-litert")))')"
+}
+
+# The labelled fixture clips (five_felix_3.wav ...), relative to the checkout: not the broken files that
+# the error tests keep beside them (handd classify reports those and exits 1).
+labelled_clips() {
+    (cd "$src" && for clip in tests/data/*.wav; do
+        case "$(basename "$clip")" in zero_* | one_* | two_* | three_* | four_* | five_* | on_* | off_* | unknown_*)
+            echo "$clip" ;;
+        esac
+    done)
+}
+
+# The float32 models run about 800 times slower under qemu than natively here (Whisper: about 25 s of
+# emulated CPU per 1.5 s window, against 30 ms), so they get four of the clips (four words, three sources);
+# the int8 keyword models get all of them.
+float_clips="tests/data/two_felix_3.wav tests/data/off_sc2test_0.wav tests/data/five_fsdd_2.wav tests/data/unknown_felix_3.wav"
+
+# Every keyword model (sidecar handd-model/1) through `handd classify` on the fixture clips, here with this
+# checkout and in the root with the installed package; scripts/aarch64_models.py compares them (TOLERANCE:
+# the int8 models byte for byte, the float Whisper model to its printed rounding).
 classify_both() {
-    local model out=0
-    # The keyword models (sidecar handd-model/1); the speaker encoder is checked by tests/test_runtime.py.
+    local model name out=0 all clips
+    all="$(labelled_clips | tr '\n' ' ')"
+    [ -n "$all" ] || die "no labelled clips in $src/tests/data"
     for model in $(cd "$src" && grep -l '"format": "handd-model/1"' models/*.json | sed 's/\.json$/.tflite/'); do
-        local name
         name="$(basename "$model" .tflite)"
-        (cd "$src" && PYTHONPATH="$src" "$host_python" -m handd.cli classify --model "$model" tests/data/*.wav \
-            >"$cache/classify-$name.x86_64.jsonl" 2>/dev/null) || true
-        in_root /bin/sh -c "cd /src && /opt/handd/bin/handd classify --model $model tests/data/*.wav" \
-            >"$cache/classify-$name.aarch64.jsonl" 2>/dev/null || true
-        local lines
-        lines=$(wc -l <"$cache/classify-$name.aarch64.jsonl")
-        [ "$lines" -gt 0 ] || die "handd classify printed nothing on aarch64 ($name)"
-        if cmp -s "$cache/classify-$name.x86_64.jsonl" "$cache/classify-$name.aarch64.jsonl"; then
-            say "classify $name: $lines clips, aarch64 output identical to x86-64"
-        else
-            diff "$cache/classify-$name.x86_64.jsonl" "$cache/classify-$name.aarch64.jsonl" | head -20 >&2
-            out=1
-        fi
+        clips="$all"
+        grep -q '"quantization": "float' "$src/${model%.tflite}.json" && clips="$float_clips"
+        say "classify $name: $(echo "$clips" | wc -w) clips"
+        (cd "$src" && PYTHONPATH="$src" "$host_python" -m handd.cli classify --model "$model" $clips \
+            >"$cache/classify-$name.x86_64.jsonl" 2>"$cache/classify-$name.x86_64.log") \
+            || die "handd classify failed on x86-64 ($name; log: $cache/classify-$name.x86_64.log)"
+        in_root /bin/sh -c "cd /src && /opt/handd/bin/handd classify --model /opt/handd/share/handd/models/$name.tflite $clips" \
+            >"$cache/classify-$name.aarch64.jsonl" 2>"$cache/classify-$name.aarch64.log" \
+            || die "handd classify failed on aarch64 ($name; log: $cache/classify-$name.aarch64.log)"
+        compare_models "$cache/classify-$name.x86_64.jsonl" "$cache/classify-$name.aarch64.jsonl" "$name" || out=1
     done
-    [ "$out" = 0 ] || die "handd classify differs between aarch64 and x86-64 (files in $cache)"
+    [ "$out" = 0 ] || die "handd classify differs between aarch64 and x86-64 beyond the tolerance (files in $cache)"
+}
+
+compare_models() {
+    "$host_python" "$src/scripts/aarch64_models.py" compare "$@" | sed 's/^/test-aarch64: /'
+    return "${PIPESTATUS[0]}"
+}
+
+# onnxruntime (the `vad` extra; the same version as this machine's) goes into /opt/handd-vad, so the venv
+# stays as `make install` made it. Once; again when this machine's version changes.
+vad_runtime() {
+    local ort
+    ort="$("$host_python" -c 'import importlib.metadata as m; print(m.version("onnxruntime"))' 2>/dev/null)" \
+        || die "this machine's $host_python has no onnxruntime (pip install 'handd[vad]')"
+    if [ "$(cat "$root/opt/handd-vad/.complete" 2>/dev/null)" = "$ort" ]; then
+        say "onnxruntime $ort: cached in /opt/handd-vad"
+        return
+    fi
+    say "onnxruntime $ort into /opt/handd-vad (log: $cache/vad.log)"
+    in_root /bin/sh -c "rm -rf /opt/handd-vad && /opt/handd/bin/pip install -q --no-deps --target /opt/handd-vad \
+        onnxruntime==$ort && echo $ort >/opt/handd-vad/.complete" >"$cache/vad.log" 2>&1 \
+        || { tail -20 "$cache/vad.log" >&2; die "onnxruntime $ort did not install in the root (log: $cache/vad.log)"; }
+}
+
+# The float models beside the keyword models, on the float clips: the speaker encoder (ge2e.tflite) embeds
+# each clip, and the trigger's Silero VAD (ONNX) scores each 512-sample chunk; the installed package must
+# find the installed ONNX model (handd.listen.vad.silero_model).
+float_models_both() {
+    local clips="$float_clips"
+    # shellcheck disable=SC2086
+    (cd "$src" && PYTHONPATH="$src" "$host_python" scripts/aarch64_models.py outputs models $clips \
+        >"$cache/models.x86_64.jsonl" 2>"$cache/models.x86_64.log") \
+        || die "scripts/aarch64_models.py failed on x86-64 (log: $cache/models.x86_64.log)"
+    in_root /bin/sh -c "cd /src && PYTHONPATH=/opt/handd-vad /opt/handd/bin/python scripts/aarch64_models.py \
+        outputs /opt/handd/share/handd/models $clips" \
+        >"$cache/models.aarch64.jsonl" 2>"$cache/models.aarch64.log" \
+        || die "scripts/aarch64_models.py failed on aarch64 (log: $cache/models.aarch64.log)"
+    local out=0
+    compare_models "$cache/models.x86_64.jsonl" "$cache/models.aarch64.jsonl" ge2e || out=1
+    compare_models "$cache/models.x86_64.jsonl" "$cache/models.aarch64.jsonl" silero || out=1
+    [ "$out" = 0 ] || die "the float models differ between aarch64 and x86-64 beyond the tolerance (files in $cache)"
 }
 
 # The first 13 s of the demo recording (armed by "on", two poses, an unknown word) through `handd replay`:
@@ -222,19 +318,28 @@ with wave.open(sys.argv[1]) as r, wave.open(sys.argv[2], "wb") as w:
     w.setparams(r.getparams())
     w.writeframes(r.readframes(13 * r.getframerate()))
 EOF
-    (cd "$src" && PYTHONPATH="$src" "$host_python" -m handd.cli replay "$clip" 2>/dev/null) \
-        | filter_records >"$cache/replay.x86_64.jsonl"
-    # The installed config names the installed model (the package's default path is the checkout's).
-    in_root /opt/handd/bin/handd replay /replay-13s.wav --config /etc/handd/handd.yaml 2>/dev/null \
-        | filter_records >"$cache/replay.aarch64.jsonl"
+    # Both sides run the installed configuration (etc/handd.yaml) with the int8 keyword model (kws.tflite,
+    # the low-power option): the default Whisper model would cost about 25 s of emulated CPU per utterance,
+    # and classify above has compared it already. On x86-64 the model paths name the checkout's models.
+    sed 's|^\(  path: /opt/handd/share/handd/models/\)whisper.tflite|\1kws.tflite|' "$src/etc/handd.yaml" \
+        >"$root/etc/handd/handd.kws.yaml"
+    grep -q '^  path: /opt/handd/share/handd/models/kws.tflite' "$root/etc/handd/handd.kws.yaml" \
+        || die "etc/handd.yaml has no model.path line naming whisper.tflite to replace"
+    sed "s|/opt/handd/share/handd/models/|$src/models/|" "$root/etc/handd/handd.kws.yaml" >"$cache/handd.x86_64.yaml"
+    (cd "$src" && PYTHONPATH="$src" "$host_python" -m handd.cli replay "$clip" --config "$cache/handd.x86_64.yaml" \
+        >"$cache/replay.x86_64.log" 2>&1) || die "handd replay failed on x86-64 (log: $cache/replay.x86_64.log)"
+    in_root /opt/handd/bin/handd replay /replay-13s.wav --config /etc/handd/handd.kws.yaml >"$cache/replay.aarch64.log" 2>&1 \
+        || die "handd replay failed on aarch64 (log: $cache/replay.aarch64.log)"
     rm -f "$clip"
+    filter_records <"$cache/replay.x86_64.log" >"$cache/replay.x86_64.jsonl"
+    filter_records <"$cache/replay.aarch64.log" >"$cache/replay.aarch64.jsonl"
     commands=$(grep -c '"command"' "$cache/replay.aarch64.jsonl" || true)
-    [ "$commands" -gt 0 ] || die "handd replay on aarch64 recognized no command"
-    cmp -s "$cache/replay.x86_64.jsonl" "$cache/replay.aarch64.jsonl" || {
+    [ "$commands" -gt 0 ] || die "handd replay on aarch64 recognized no command (log: $cache/replay.aarch64.log)"
+    compare_models "$cache/replay.x86_64.jsonl" "$cache/replay.aarch64.jsonl" replay || {
         diff "$cache/replay.x86_64.jsonl" "$cache/replay.aarch64.jsonl" | head -20 >&2
         die "handd replay differs between aarch64 and x86-64 (files in $cache)"
     }
-    say "replay: $commands commands, $(grep -c '"dac"' "$cache/replay.aarch64.jsonl") dac writes, identical to x86-64"
+    say "replay: $commands commands, $(grep -c '"dac"' "$cache/replay.aarch64.jsonl") dac writes"
 }
 
 filter_records() {
@@ -250,37 +355,55 @@ for line in sys.stdin:
 '
 }
 
-# The test suite's architecture-dependent part (a documented subset: the whole not-slow suite takes too
-# long under emulation): the model runtime and features, the real PyAudio/ALSA capture stack (PyAudio is
-# compiled from source on aarch64), the I2C framing, the config, the installer's platform checks, the unit
-# checks, and every shipped model on the oldest supported runtime (tests/test_runtime.py, slow included).
-# The dev venv has `.[dev]` only, no train extra (no TensorFlow under emulation), so this is also the check
-# that those tests need nothing from it.
+# The test suite's architecture-dependent part (a documented subset: the whole suite takes hours under
+# emulation here): the model runtime and features, the real PyAudio/ALSA capture stack (PyAudio is compiled
+# from source on aarch64), the I2C framing, the config, the installer's platform checks, the unit checks,
+# the selftest (one invoke of the default model). The dev venv has the installed packages and pytest only,
+# no train extra (no TensorFlow under emulation), so this is also the check that those tests need nothing
+# from it.
 test_files=(
-    tests/test_runtime.py tests/test_classify.py tests/test_features.py tests/test_wavfile.py
+    tests/test_runtime.py tests/test_features.py tests/test_wavfile.py tests/test_whisper_features.py
     tests/test_capture.py tests/test_selftest.py tests/test_ltc2605.py tests/test_i2c_node.py
     tests/test_settings.py tests/test_platform.py tests/test_unit.py tests/test_systemd.py tests/test_synth.py
 )
-# Left out: every other test file (the daemon and control end-to-end runs, the state machines, training,
-# evaluation, the bench): pure Python logic that does not depend on the architecture, and together they
-# would take hours under emulation on this 2-core machine. Nothing inside the files above is deselected.
+# Left out: the slow tests (-m 'not slow'), and test_classify.py, test_whisper_model.py and test_speaker.py,
+# which run the float32 models (Whisper, GE2E) on every fixture clip: at about 25 s of emulated CPU per
+# Whisper window that is hours here (test_runtime's every-model-on-the-oldest-runtime test alone is 64
+# Whisper windows); the classify and float-model steps above compare those models with x86-64 on fewer
+# clips instead, and the tests run natively in `make test`. Every other test file (the daemon and control
+# end-to-end runs, the state machines, training, evaluation, the bench) is pure Python logic that does not
+# depend on the architecture. Nothing inside the files above is deselected but the slow tests.
 
+# The dev venv: the installed venv's packages (exactly what `make install` put there) through a .pth file,
+# plus pytest, at the dev extra's version, installed with the installed venv's pip (no ensurepip, no handd
+# wheel: the tests import /src). The subset needs nothing else from the dev extra (ruff, mypy, matplotlib
+# and the rest are tools that do not run here, and each would cost minutes under emulation). Remade when
+# pyproject.toml changes.
 dev_venv() {
-    local want
+    local want pytest
     want="$(sha256sum "$src/pyproject.toml" | cut -c1-12)"
     if [ "$(cat "$root/opt/handd-dev/.pyproject" 2>/dev/null)" = "$want" ]; then
-        say "dev venv: cached (/opt/handd-dev, .[dev])"
+        say "dev venv: cached (/opt/handd-dev: /opt/handd's packages and pytest)"
         return
     fi
-    in_root /bin/sh -c 'rm -rf /opt/handd-dev && python3 -m venv /opt/handd-dev \
-        && /opt/handd-dev/bin/pip install -q "/src[dev]"' >"$cache/dev-venv.log" 2>&1 \
+    pytest="$("$host_python" -c '
+import sys, tomllib
+extra = tomllib.load(open(sys.argv[1], "rb"))["project"]["optional-dependencies"]["dev"]
+print(next(r for r in extra if r.split(">")[0].split("=")[0].strip() == "pytest"))' "$src/pyproject.toml")"
+    say "dev venv: /opt/handd-dev with /opt/handd's packages and $pytest (log: $cache/dev-venv.log)"
+    in_root /bin/sh -c "rm -rf /opt/handd-dev && python3 -m venv --without-pip /opt/handd-dev \
+        && /opt/handd/bin/python -c 'import site; print(site.getsitepackages()[0])' \
+            >/opt/handd-dev/lib/python3.11/site-packages/handd-installed.pth \
+        && /opt/handd/bin/python -m pip --python /opt/handd-dev/bin/python install -q '$pytest'" \
+        >"$cache/dev-venv.log" 2>&1 \
         || { tail -30 "$cache/dev-venv.log" >&2; die "the dev venv failed (log: $cache/dev-venv.log)"; }
     echo "$want" >"$root/opt/handd-dev/.pyproject"
 }
 
 run_tests() {
-    if ! in_root /bin/sh -c "cd /src && PYTHONPATH=/src /opt/handd-dev/bin/python -m pytest -q \
-        -p no:cacheprovider -m 'not hardware' ${test_files[*]}" 2>&1 | tee "$cache/pytest.log" | tail -15; then
+    say "pytest ${test_files[*]} (log: $cache/pytest.log)"
+    if ! in_root /bin/sh -c "cd /src && PYTHONPATH=/src /opt/handd-dev/bin/python -m pytest -q -rs \
+        -p no:cacheprovider -m 'not hardware and not slow' ${test_files[*]}" 2>&1 | tee "$cache/pytest.log"; then
         die "tests failed on aarch64 (log: $cache/pytest.log)"
     fi
 }
@@ -299,11 +422,14 @@ step "binfmt_misc" binfmt
 step "arm64 root (debootstrap)" make_root
 step "copy the checkout" copy_source
 step "make install in the root" install_in_root
-step "classify, both models vs x86-64" classify_both
+step "classify, keyword models vs x86-64" classify_both
+step "onnxruntime in the root" vad_runtime
+step "speaker encoder, Silero VAD vs x86-64" float_models_both
 step "replay 13 s vs x86-64" replay_both
 if [ "$mode" = full ]; then
     step "dev venv in the root (.[dev])" dev_venv
     step "tests (subset) on aarch64" run_tests
 fi
-summary+=("$(printf '%-34s %5d s' "total" "$(($(date +%s) - started_all))")")
+current_step="summary"
+summary+=("$(printf '%-40s %5d s' "total" "$(($(date +%s) - started_all))")")
 summarize
