@@ -123,8 +123,9 @@ def compare(x86: Path, arm: Path, model: str) -> bool:
         if values_a:
             worst = max(worst, float(np.max(np.abs(np.subtract(values_a, values_b)))))
     ok = labels == 0 and worst <= tolerance
+    differ = f", {labels} labels differ" if "scores" in ours[0] else ""
     print(
-        f"{model}: {len(ours)} clips, {labels} labels differ, largest difference {worst:.3g}"
+        f"{model}: {len(ours)} clips{differ}, largest difference {worst:.3g}"
         f" (allowed {tolerance:g}): {'within the tolerance' if ok else 'DIFFERS'}"
     )
     return ok

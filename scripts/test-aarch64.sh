@@ -427,7 +427,7 @@ step "onnxruntime in the root" vad_runtime
 step "speaker encoder, Silero VAD vs x86-64" float_models_both
 step "replay 13 s vs x86-64" replay_both
 if [ "$mode" = full ]; then
-    step "dev venv in the root (.[dev])" dev_venv
+    step "dev venv (installed packages, pytest)" dev_venv
     step "tests (subset) on aarch64" run_tests
 fi
 current_step="summary"
