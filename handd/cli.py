@@ -120,6 +120,12 @@ def _parser() -> argparse.ArgumentParser:
         "--vad", choices=("energy", "webrtc", "silero"), default=None, help="override trigger.vad"
     )
     stream.add_argument("--model", type=Path, default=None, help="override model.path")
+    stream.add_argument(
+        "--draw",
+        choices=("speaker", "clip"),
+        default="speaker",
+        help="each utterance: a speaker first, then one of their clips (default), or any clip of the word",
+    )
     stream.set_defaults(func=_eval_stream)
 
     enroll_eval = eval_sub.add_parser(
@@ -341,6 +347,7 @@ def _eval_stream(args: argparse.Namespace) -> int:
         bed=args.bed,
         vad=args.vad,
         model=args.model,
+        draw=args.draw,
     )
 
 

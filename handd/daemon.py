@@ -37,7 +37,7 @@ from handd.hand.facade import Hand
 from handd.hand.gestures import GestureMachine
 from handd.hand.ltc2605 import FakeLTC2605, I2CBus, SMBusI2C
 from handd.listen.capture import AudioSource, PyAudioSource, StallingSource, WavSource
-from handd.listen.classifier import Classifier
+from handd.listen.classifier import Classifier, Prediction
 from handd.listen.decision import Accepted, Decider, DecisionSettings
 from handd.listen.features import SAMPLE_RATE
 from handd.listen.speaker import SpeakerEncoder
@@ -89,6 +89,9 @@ class Pipeline:
     live: bool = True
     """Live operation: the safety guards on the monotonic clock, the audio stall guard (module docstring).
     Safe by default; a replay (`main_replay`, `handd eval stream`) sets False to stay on audio time."""
+    record_scores: bool = False
+    """Every ``utterance`` record also carries the classifier's scores (`handd eval stream` re-decides
+    offline from them); off in operation, where the top label and confidence are enough."""
 
     async def run(self) -> int:
         config, emit, clock = self.config, self.emit, self.clock
@@ -219,8 +222,9 @@ class Pipeline:
         self, window: Window, model: Classifier, wearer: Wearer, decider: Decider, hand: Hand
     ) -> None:
         started = time.perf_counter()
-        prediction = await asyncio.to_thread(model.classify, window.samples)
+        prediction, compute_cpu_s = await asyncio.to_thread(_timed_classify, model, window.samples)
         now = window.decided_t  # the audio time the window was complete, not the end of its chunk
+        heard = self.clock.now()  # the end of the chunk that completed it: when the daemon could know
         if wearer.window(
             window.samples,
             window.reason,
@@ -248,9 +252,13 @@ class Pipeline:
             "window_end_t": round(window.end_t, 3),
             "reason": window.reason,
             "audio_t": round(now, 3),
-            "latency_s": round(now - window.speech_end_t + compute_s, 4),
+            "chunk_end_t": round(heard, 3),
+            "latency_s": round(heard - window.speech_end_t + compute_s, 4),
             "compute_ms": round(compute_s * 1000, 2),
+            "compute_cpu_ms": round(compute_cpu_s * 1000, 2),
         }
+        if self.record_scores:
+            record["scores"] = {label: round(float(p), 4) for label, p in prediction.scores.items()}
         if wearer.active is not None:
             best = max(scores, key=lambda label: scores[label])
             record.update(adapted_label=best, adapted_confidence=round(float(scores[best]), 4))
@@ -385,6 +393,14 @@ class Controls:
             state = self.hand.gestures.state
         if state == "armed":
             self.hand.request("disarm", {})
+
+
+def _timed_classify(model: Classifier, samples: Any) -> tuple[Prediction, float]:
+    """The prediction and the CPU time this thread spent on it (s): on a loaded machine the wall time
+    also holds the waits for a core, which the device would not have."""
+    started = time.thread_time()
+    prediction = model.classify(samples)
+    return prediction, time.thread_time() - started
 
 
 def _candidate(scores: Mapping[str, float], settings: DecisionSettings) -> bool:

@@ -50,6 +50,21 @@ def test_replay_hears_the_commands_and_ignores_the_rest(demo_records: list[dict[
     assert len(rejected) == 1  # "dog"
 
 
+def test_utterance_records_say_when_the_daemon_could_know(demo_records: list[dict[str, object]]) -> None:
+    # The window is complete at audio_t, but the daemon sees it only with the end of its capture chunk
+    # (1600 samples, 0.1 s); the latency counts from the trigger's speech end to that, plus the compute.
+    utterances = [r for r in demo_records if r["event"] == "utterance"]
+    assert utterances
+    for r in utterances:
+        heard, decided = float(r["chunk_end_t"]), float(r["audio_t"])  # type: ignore[arg-type]
+        assert decided <= heard < decided + 0.1 + 1e-6
+        assert round(heard * 16000) % 1600 == 0, "a chunk boundary"
+        assert 0.0 < float(r["compute_cpu_ms"]) <= float(r["compute_ms"]) + 5.0  # type: ignore[arg-type]
+        expected = heard - float(r["speech_end_t"]) + float(r["compute_ms"]) / 1000  # type: ignore[arg-type]
+        assert float(r["latency_s"]) == pytest.approx(expected, abs=2e-3)  # type: ignore[arg-type]
+        assert "scores" not in r, "the full scores only when asked for (handd eval stream)"
+
+
 def test_replay_applies_poses_only_while_armed(demo_records: list[dict[str, object]]) -> None:
     voice = [
         (r["word"], r["pose"]) for r in demo_records if r["event"] == "gesture" and r["word"] != "shutdown"

@@ -167,3 +167,52 @@ def test_placement_figures_from_the_utterance_records() -> None:
     assert json.loads(json.dumps(m)) == m, "plain JSON numbers (metrics.json)"
     text = stream_eval.markdown(m | {"replay_speed_x": 1.0, "snr_db": [5.0, 30.0], "speakers": 1})
     assert "| utterances whose window ran to max_speech_s | 1 of 3 (1 such windows in all) |" in text
+
+
+def test_latency_is_reported_in_its_parts() -> None:
+    said = [utterance("two", 1.0, 1.4)]
+    records = [
+        command("two", 1.52),
+        # the window was complete at 1.52 s (audio), its chunk ended at 1.6 s, then 40 ms of wall time
+        # of which 25 ms on the CPU
+        {
+            "event": "utterance",
+            "audio_t": 1.52,
+            "chunk_end_t": 1.6,
+            "compute_ms": 40.0,
+            "compute_cpu_ms": 25.0,
+        },
+    ]
+    m = stream_eval.score(said, records, duration_s=3600.0)
+    assert m["latency_audio_p50_ms"] == pytest.approx(120.0)
+    assert m["chunk_wait_p50_ms"] == pytest.approx(80.0)
+    assert (m["compute_p50_ms"], m["compute_cpu_p50_ms"]) == (pytest.approx(40.0), pytest.approx(25.0))
+    assert m["latency_p50_ms"] == pytest.approx(240.0), "the headline: audio + chunk + wall compute"
+    assert m["latency_cpu_p50_ms"] == pytest.approx(225.0)
+    text = stream_eval.markdown(m | {"replay_speed_x": 1.0, "snr_db": [5.0, 30.0], "speakers": 1})
+    assert "| of which the trigger, audio time p50 / p95 | 120.0 / 120.0 ms |" in text
+
+
+def _many_takes(tmp_path: Path) -> list[data.Clip]:
+    """Speaker "many" has 30 takes of "two", speaker "once" one; one other word each."""
+    t = np.arange(8000) / 16000
+    word = np.concatenate([np.zeros(2000), 8000 * np.sin(2 * np.pi * 200 * t) * np.hanning(8000)])
+    path = tmp_path / "two.wav"
+    wavfile.write(path, word)
+    clips = [data.Clip(path, "two", "two", "toy", "many", "test") for _ in range(30)]
+    clips.append(data.Clip(path, "two", "two", "toy", "once", "test"))
+    clips += [data.Clip(path, "unknown", "dog", "toy", s, "test") for s in ("many", "once")]
+    return clips
+
+
+@pytest.mark.parametrize(("draw", "share_once"), [("speaker", (0.35, 0.65)), ("clip", (0.0, 0.12))])
+def test_the_stream_counts_speakers_not_takes(
+    tmp_path: Path, draw: str, share_once: tuple[float, float]
+) -> None:
+    clips = _many_takes(tmp_path)
+    spec = stream_eval.StreamSpec(minutes=6.0, seed=0, draw=draw)  # type: ignore[arg-type]
+    _, truth = stream_eval.build_stream(clips, _noise_folder(tmp_path), spec)
+    twos = [u for u in truth if u.label == "two"]
+    assert len(twos) > 50
+    share = sum(u.speaker == "once" for u in twos) / len(twos)
+    assert share_once[0] <= share <= share_once[1], share

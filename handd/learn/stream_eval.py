@@ -13,6 +13,11 @@ Two beds (``--bed``):
   (+-4 dB over tens of seconds), as a room's noise does. Each utterance's SNR is against the bed around it
   (1 s either side), so it is what a listener hears at that moment.
 
+Each utterance is drawn speaker first (``--draw speaker``, the default): a word (or "another word"), then one
+of the speakers with a clip of it, then one of that speaker's clips, so a speaker with 50 takes of every
+digit (FSDD's) weighs as much as one with a single take and the stream figures count people. ``--draw
+clip`` is the old composer: any clip of the word, so the speakers with many takes say most of the stream.
+
 It is replayed through the daemon's own `Pipeline` (audio time, simulated hand) and scored:
 
 - recall per command word: a `command` record with the right word between the utterance's start and 1.5 s
@@ -22,7 +27,12 @@ It is replayed through the daemon's own `Pipeline` (audio time, simulated hand) 
 - triggers in noise: a `command` record outside every utterance;
 - false movements: `gesture` records caused by a voice word that was not said (substitutions, accepted
   unknowns and triggers in noise that moved a finger), per hour of stream;
-- latency from speech end (true end, from the clip's energy envelope) to the `command` record, plus compute;
+- latency from speech end (true end, from the clip's energy envelope), in three parts that are reported
+  apart: the trigger's, in audio time (the frame at which the window was complete: the hangover, the
+  detector's lag); the wait for the rest of the capture chunk holding that frame (the daemon only sees
+  whole chunks, ``audio.capture.chunk_samples``); the classifier's compute, as wall time (what a live
+  daemon on this machine, at its load, would add) and as the CPU time of the thread (what an unshared
+  core adds). The headline latency is the wall one: audio + chunk + compute wall;
 - replay speed: stream seconds per wall second;
 - window placement (from the daemon's ``utterance`` records: every classified window): per command or
   other-word utterance the first window that overlaps its speech, the distance of its centre from the
@@ -64,8 +74,15 @@ if TYPE_CHECKING:
 
 COMMANDS = tuple(label for label in LABELS if label != "unknown")
 MATCH_AFTER_END_S = 1.5
+LATENCY_PARTS = ("latency", "latency_audio", "chunk_wait", "compute", "compute_cpu", "latency_cpu")
+"""Per hit, from the true speech end (module docstring): ``latency`` = chunk end + compute wall (the
+headline), ``latency_audio`` = the frame that completed the window (the trigger's part), ``chunk_wait`` =
+the rest of its capture chunk, ``compute``/``compute_cpu`` = the classifier's wall / CPU time,
+``latency_cpu`` = chunk end + compute CPU (a core of its own)."""
 Bed = Literal["pieces", "continuous"]
 BEDS: tuple[Bed, ...] = ("pieces", "continuous")
+Draw = Literal["speaker", "clip"]
+DRAWS: tuple[Draw, ...] = ("speaker", "clip")
 CROSSFADE_S = 0.5
 QUIET_DBFS = -70.0
 """Continuous bed: 10 ms frames of a recording quieter than this are cut out (digital silence, pauses)."""
@@ -100,6 +117,9 @@ class StreamSpec:
     seed: int = 0
     bed: Bed = "pieces"
     """``pieces`` or ``continuous`` (the module docstring)."""
+    draw: Draw = "speaker"
+    """``speaker``: a speaker first, then one of their clips; ``clip``: any clip of the word (the module
+    docstring)."""
 
 
 def speech_bounds(samples: npt.NDArray[np.float64], rate: int = SAMPLE_RATE) -> tuple[int, int]:
@@ -122,21 +142,26 @@ def build_stream(
 ) -> tuple[npt.NDArray[np.float64], list[Utterance]]:
     """A random labelled stream of ``spec.minutes``: the samples (int16 units, 16 kHz) and the truth."""
     rng = np.random.default_rng(spec.seed)
-    others = [c for c in clips if c.label == "unknown"]
-    by_label: dict[str, list[data.Clip]] = {}
+    in_order: dict[str, list[data.Clip]] = {}  # label -> its clips in the folder's order
+    by_speaker: dict[str, dict[str, list[data.Clip]]] = {}  # label -> speaker -> their clips of it
     for clip in clips:
-        if clip.label != "unknown":
-            by_label.setdefault(clip.label, []).append(clip)
-    if not by_label:
+        in_order.setdefault(clip.label, []).append(clip)
+        by_speaker.setdefault(clip.label, {}).setdefault(clip.speaker, []).append(clip)
+    labels = sorted(label for label in in_order if label != "unknown")
+    if not labels:
         raise ValueError("no command-word clips to build a stream from")
-    labels = sorted(by_label)
     budget = spec.minutes * 60 * SAMPLE_RATE - spec.gap_s[1] * SAMPLE_RATE
     chosen: list[tuple[data.Clip, float]] = []
     while budget > 0:
-        if others and rng.random() < spec.other_fraction:
-            group = others
+        if "unknown" in in_order and rng.random() < spec.other_fraction:
+            label = "unknown"
         else:
-            group = by_label[labels[int(rng.integers(len(labels)))]]
+            label = labels[int(rng.integers(len(labels)))]
+        if spec.draw == "speaker":
+            speakers = sorted(by_speaker[label])
+            group = by_speaker[label][speakers[int(rng.integers(len(speakers)))]]
+        else:  # any clip of the word (the composer before the speaker draw)
+            group = in_order[label]
         clip = group[int(rng.integers(len(group)))]
         chosen.append((clip, float(rng.uniform(*spec.snr_db))))
         budget -= len(_trimmed(str(clip.path))) + float(np.mean(spec.gap_s)) * SAMPLE_RATE
@@ -262,8 +287,7 @@ def score(utterances: Sequence[Utterance], records: Sequence[Record], duration_s
     """The streaming metrics of the module doc from the pipeline's records."""
     commands = [r for r in records if r.get("event") == "command"]
     moves = [r for r in records if r.get("event") == "gesture" and r.get("word") in COMMANDS]
-    compute_ms = {round(float(r["audio_t"]), 3): float(r.get("compute_ms", 0.0)) for r in records
-                  if r.get("event") == "utterance"}  # fmt: skip
+    windows = {round(float(r["audio_t"]), 3): r for r in records if r.get("event") == "utterance"}
 
     def utterance_at(t: float) -> Utterance | None:
         for u in utterances:
@@ -274,7 +298,7 @@ def score(utterances: Sequence[Utterance], records: Sequence[Record], duration_s
     hits: Counter[str] = Counter()
     said: Counter[str] = Counter(u.label for u in utterances)
     substitutions = unknown_accepted = noise_triggers = false_moves = 0
-    latencies = []
+    latencies: dict[str, list[float]] = {part: [] for part in LATENCY_PARTS}
     matched: set[int] = set()
     for record in commands:
         t = float(record["audio_t"])
@@ -286,7 +310,16 @@ def score(utterances: Sequence[Utterance], records: Sequence[Record], duration_s
         elif record["word"] == u.label and id(u) not in matched:
             matched.add(id(u))
             hits[u.label] += 1
-            latencies.append(t - u.speech_end_t + compute_ms.get(round(t, 3), 0.0) / 1000)
+            window: Record = windows.get(round(t, 3), {})
+            heard = float(window.get("chunk_end_t", t))
+            wall = float(window.get("compute_ms", 0.0)) / 1000
+            cpu = float(window["compute_cpu_ms"]) / 1000 if "compute_cpu_ms" in window else wall
+            latencies["latency"].append(heard - u.speech_end_t + wall)
+            latencies["latency_audio"].append(t - u.speech_end_t)
+            latencies["chunk_wait"].append(heard - t)
+            latencies["compute"].append(wall)
+            latencies["compute_cpu"].append(cpu)
+            latencies["latency_cpu"].append(heard - u.speech_end_t + cpu)
         elif record["word"] != u.label:
             substitutions += 1
     for move in moves:
@@ -313,8 +346,11 @@ def score(utterances: Sequence[Utterance], records: Sequence[Record], duration_s
         "false_movements_per_hour_ci95": (
             [round(bound / hours, 2) for bound in _poisson_interval(false_moves)] if hours else None
         ),
-        "latency_p50_ms": round(float(np.percentile(latencies, 50)) * 1000, 1) if latencies else None,
-        "latency_p95_ms": round(float(np.percentile(latencies, 95)) * 1000, 1) if latencies else None,
+        **{
+            f"{part}_p{q}_ms": round(float(np.percentile(values, q)) * 1000, 1) if values else None
+            for part, values in latencies.items()
+            for q in (50, 95)
+        },
         **placement,
     }
 
@@ -394,8 +430,9 @@ async def _replay(config: Config, wav: Path) -> tuple[list[Record], float]:
     source = WavSource(wav, loop=False, realtime=False, chunk_samples=config.audio.capture.chunk_samples)
     bus = FakeLTC2605(address=config.actuator.address, clock=clock.now, emit=emit)
     pipeline = Pipeline(
-        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock, live=False
-    )
+        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock, live=False,
+        record_scores=True,
+    )  # fmt: skip
     started = time.perf_counter()
     await pipeline.run()
     return records, time.perf_counter() - started
@@ -420,6 +457,12 @@ def evaluate(config: Config, clips: Sequence[data.Clip], noise: Sequence[Path], 
     metrics["speakers"] = len({u.speaker for u in utterances})
     metrics["model"] = config.model.path
     metrics["bed"] = spec.bed
+    metrics["draw"] = spec.draw
+    metrics["chunk_samples"] = config.audio.capture.chunk_samples
+    metrics["trigger"] = dataclasses.asdict(config.trigger)
+    decision = config.decision
+    metrics["decision"] = {"threshold": decision.threshold, "word_thresholds": dict(decision.word_thresholds),
+                           "margin": decision.margin, "refractory_s": decision.refractory_s}  # fmt: skip
     metrics["vad"] = config.trigger.vad
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     with (out / "records.jsonl").open("w") as handle:
@@ -440,8 +483,20 @@ def markdown(metrics: dict[str, Any]) -> str:
         ("triggers in noise", str(metrics["triggers_in_noise"])),
         ("false movements per hour", f"{metrics['false_movements_per_hour']}"
                                      f"{_interval(metrics.get('false_movements_per_hour_ci95'), str)}"),
-        ("latency from speech end p50 / p95",
+        ("latency from speech end p50 / p95 (wall: audio + chunk + compute here)",
          f"{metrics['latency_p50_ms']} / {metrics['latency_p95_ms']} ms"),
+        *(
+            [("of which the trigger, audio time p50 / p95",
+              f"{metrics['latency_audio_p50_ms']} / {metrics['latency_audio_p95_ms']} ms"),
+             ("the rest of the capture chunk p50 / p95",
+              f"{metrics['chunk_wait_p50_ms']} / {metrics['chunk_wait_p95_ms']} ms"),
+             ("compute, wall p50 / p95 (CPU p50 / p95)",
+              f"{metrics['compute_p50_ms']} / {metrics['compute_p95_ms']} ms "
+              f"({metrics['compute_cpu_p50_ms']} / {metrics['compute_cpu_p95_ms']} ms)"),
+             ("latency with compute on a core of its own (CPU time) p50 / p95",
+              f"{metrics['latency_cpu_p50_ms']} / {metrics['latency_cpu_p95_ms']} ms")]
+            if "latency_audio_p50_ms" in metrics else []
+        ),
         ("replay speed", f"{metrics['replay_speed_x']}x real time"),
     ]  # fmt: skip
     if "windows" in metrics:
@@ -479,6 +534,7 @@ def main(
     bed: Bed = "pieces",
     vad: str | None = None,
     model: Path | None = None,
+    draw: Draw = "speaker",
 ) -> int:
     """``handd eval stream``; ``vad`` and ``model`` override ``trigger.vad`` and ``model.path``."""
     from handd.config import load_config
@@ -504,7 +560,9 @@ def main(
     if not clips:
         print(f"handd eval stream: {folder} has no clips in split {split!r}")
         return 2
-    metrics = evaluate(config, clips, dataset.noise, StreamSpec(minutes=minutes, seed=seed, bed=bed), out)
+    metrics = evaluate(
+        config, clips, dataset.noise, StreamSpec(minutes=minutes, seed=seed, bed=bed, draw=draw), out
+    )
     print(markdown(metrics))
     print(f"\n(records, stream and truth in {out})")
     return 0
