@@ -50,9 +50,11 @@ model:
 
 trigger:
   # the speech test per 10 ms frame: energy (level over the adaptive noise floor), webrtc (WebRTC VAD) or
-  # silero (Silero VAD, ONNX); webrtc and silero need the vad extra (pip install 'handd[vad]').
-  # Measured on the same streams: docs/MODEL.md, "The trigger in continuous noise"
-  vad: energy
+  # silero (Silero VAD, ONNX, on onnxruntime; about 2 % of a core); webrtc needs the vad extra
+  # (pip install 'handd[vad]'). Silero, with the hangover and the threshold below, was chosen for the
+  # whisper model on the validation streams: docs/MODEL.md, "The trigger in continuous noise"
+  # (the built-in defaults, energy with 12 frames of hangover and threshold 0.7, were chosen for kws)
+  vad: silero
   # webrtc only: aggressiveness 0-3 (3 rejects the most non-speech)
   webrtc_mode: 3
   # silero only: speech probability that starts speech (it ends 0.15 lower)
@@ -66,16 +68,18 @@ trigger:
   release_below_peak_db: 20.0
   # after such a word, no new utterance starts until its sound is over, or for at most this long, s
   tail_max_s: 0.3
-  # quiet 10 ms frames that end an utterance (each adds 10 ms of latency)
-  hangover_frames: 12
+  # quiet 10 ms frames that end an utterance (each adds 10 ms of latency; silero already smooths its own
+  # end, so 6 instead of energy's 12 keeps the p95 latency under 300 ms)
+  hangover_frames: 6
   # shorter sounds are ignored, s
   min_speech_s: 0.06
   # a sound this long is classified at once; the rest of it is ignored, s
   max_speech_s: 1.5
 
 decision:
-  # minimum confidence (top-1 probability) for a word to become a command, 0-1
-  threshold: 0.7
+  # minimum confidence (top-1 probability) for a word to become a command, 0-1 (0.75 for the whisper model
+  # with silero: at 0.7 the validation streams had 8 false movements per hour, at 0.75 3)
+  threshold: 0.75
   # per-word thresholds replacing `threshold`, for example {zero: 0.8} (quote on and off: {'off': 0.5});
   # a word the model does not know is an error
   word_thresholds: {}

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from handd.config import load_config
 from handd.errors import ConfigError
 from handd.listen import vad as vads
 from handd.listen import wavfile
@@ -423,3 +424,12 @@ def test_the_window_is_as_long_as_the_model_asks() -> None:
         w = windows[0]
         assert w.end_t - w.start_t == pytest.approx(samples / SR)
         assert w.start_t * SR <= spans[0][0] and w.end_t * SR >= spans[0][1]
+
+
+def test_the_installed_config_ships_silero_with_its_hangover_and_threshold() -> None:
+    # Chosen for the whisper model on the validation streams (docs/MODEL.md, "Measured with the whisper
+    # model"); the built-in defaults stay the kws model's energy trigger, which the tests above assume.
+    config = load_config(Path(__file__).resolve().parent.parent / "etc" / "handd.yaml")
+    assert config.trigger.vad == "silero" and config.trigger.hangover_frames == 6
+    assert config.decision.threshold == 0.75
+    assert TriggerSettings().vad == "energy" and TriggerSettings().hangover_frames == 12
