@@ -129,16 +129,19 @@ def float_from_keras(int8_path: Path, cache: Path = FLOAT_CACHE) -> tuple[Path |
     except (OSError, ValueError, KeyError) as error:
         return None, f"the int8 sidecar does not say which Keras model it came from ({error})"
     if not keras_path.is_file():
-        return None, f"no float export beside the model and no Keras model at {keras_path}"
+        return None, f"no float export beside the model and no Keras model at {common.shown(keras_path)}"
     age_s = int8_path.stat().st_mtime - keras_path.stat().st_mtime
     if not 0 <= age_s < 3600:
-        return None, f"{keras_path} was not saved in the training run that wrote {int8_path.name}"
+        return (
+            None,
+            f"{common.shown(keras_path)} was not saved in the training run that wrote {int8_path.name}",
+        )
     out = cache / f"{int8_path.stem}_float.tflite"
     source = {"int8_sha256": sha256_of(int8_path), "keras_sha256": sha256_of(keras_path)}
     if out.is_file() and sidecar_path(out).is_file():
         cached = json.loads(sidecar_path(out).read_text())
         if cached.get("derived_from") == source and cached.get("tflite_sha256") == sha256_of(out):
-            return out, f"converted from {keras_path.name} (cached in {cache})"
+            return out, f"converted from {keras_path.name} (cached in {common.shown(cache)})"
     if importlib.util.find_spec("tensorflow") is None:
         return (
             None,
@@ -156,10 +159,10 @@ def float_from_keras(int8_path: Path, cache: Path = FLOAT_CACHE) -> tuple[Path |
         "output": {**sidecar["output"], "quantization": {"dtype": "float32", "scale": 0.0, "zero_point": 0}},
         "tflite_sha256": sha256_of(out),
         "derived_from": source,
-        "note": f"float32 TFLite converted by bench.stages from {keras_path} for the benchmark",
+        "note": f"float32 TFLite converted by bench.stages from {common.shown(keras_path)} for the benchmark",
     }
     sidecar_path(out).write_text(json.dumps(float_sidecar, indent=2) + "\n")
-    return out, f"converted from {keras_path.name} (cached in {cache})"
+    return out, f"converted from {keras_path.name} (cached in {common.shown(cache)})"
 
 
 def _float_export_worker(keras_path: Path, out: Path) -> None:
