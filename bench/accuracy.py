@@ -15,7 +15,7 @@ from bench import common
 from bench.common import BenchClip
 from bench.stages import variants
 
-THRESHOLDS: tuple[float, ...] = (0.0, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+THRESHOLDS: tuple[float, ...] = (0.0, 0.3, 0.4, 0.5, 0.6, 0.7, 0.75, 0.8, 0.9)
 
 
 def run(
@@ -27,7 +27,6 @@ def run(
     log: Any = print,
 ) -> dict[str, Any]:
     """Score every model variant on ``clips``; writes ``accuracy.json`` under ``out`` and returns it."""
-    from handd.config import Config
     from handd.listen import wavfile
     from handd.listen.classifier import Classifier
     from handd.listen.decision import Decider
@@ -36,7 +35,8 @@ def run(
     recordings = [wavfile.read(clip.path) for clip in clips]
     truth = [clip.label for clip in clips]
     speakers, sources = [clip.speaker for clip in clips], [clip.source for clip in clips]
-    config = Config()
+    # The daemon's decision as installed (etc/handd.yaml's decision section), not the built-in default.
+    config = common.installed_config("decision")
     rows = []
     for variant in found:
         log(f"accuracy: {variant.name} on {len(clips)} clips")

@@ -129,6 +129,32 @@ def shown(path: str | Path) -> str:
     return os.path.relpath(Path(path).resolve(), REPO)
 
 
+INSTALLED_CONFIG = REPO / "etc" / "handd.yaml"
+
+
+def installed_sections(*names: str) -> dict[str, Any]:
+    """Those sections of the installed configuration (``etc/handd.yaml``), minus keys naming device files."""
+    import yaml
+
+    loaded = yaml.safe_load(INSTALLED_CONFIG.read_text()) or {}
+    sections = {name: dict(loaded.get(name) or {}) for name in names}
+    if "decision" in sections:
+        sections["decision"].pop("enrollment", None)  # /var/lib/handd/...: the wearer's, not the bench's
+    return sections
+
+
+def installed_config(*names: str) -> Any:
+    """A `handd.config.Config` with those sections of the installed configuration, the rest built-in."""
+    import tempfile
+
+    from handd.config import load_config
+
+    with tempfile.TemporaryDirectory(prefix="bench-config-") as folder:
+        path = Path(folder) / "handd.yaml"
+        path.write_text(json.dumps(installed_sections(*names)) + "\n")
+        return load_config(path)
+
+
 def load_clips(root: Path, split: str) -> tuple[list[BenchClip], dict[str, Any]]:
     """The clips of ``split`` (``all``, ``train``, ``val``, ``test``) under ``root``, and their summary."""
     from handd.learn import data

@@ -143,6 +143,9 @@ def stream_eval(
         return {"error": f"handd eval stream exited {done.returncode}: {(done.stderr or done.stdout)[-800:]}"}
     metrics: dict[str, Any] = json.loads(metrics_file.read_text())
     shown = " ".join(["handd", *command[len(handd_command()) :]]).replace(str(out), "TMP/stream")
+    shown = shown.replace(str(folder), common.shown(folder))
+    if isinstance(metrics.get("model"), str):
+        metrics["model"] = common.shown(metrics["model"])
     metrics["command"] = shown.replace(str(config), "TMP/bench.yaml") if config else shown
     metrics["wall_s"] = round(wall, 1)
     metrics["stream_wav"] = str(out / "stream.wav")
@@ -182,11 +185,14 @@ def run(
     notes: list[str] = []
     with tempfile.TemporaryDirectory(prefix="bench-daemon-") as folder_name:
         work = Path(folder_name)
-        config = None
+        # The daemon as installed: the trigger and decision sections of etc/handd.yaml (the built-in defaults
+        # are the kws model's), on the default model unless --models names another folder.
+        config = work / "bench.yaml"
+        sections = common.installed_sections("trigger", "decision")
         if models.resolve() != common.MODELS.resolve():
-            config = work / "bench.yaml"
-            config.write_text(f"model:\n  path: {json.dumps(str((models / 'kws.tflite').resolve()))}\n")
-        log(f"daemon: handd eval stream {folder} --split {split} --minutes {minutes:g}")
+            sections["model"] = {"path": str((models / "kws.tflite").resolve())}
+        config.write_text(json.dumps(sections) + "\n")  # JSON is YAML
+        log(f"daemon: handd eval stream {common.shown(folder)} --split {split} --minutes {minutes:g}")
         stream = stream_eval(folder, split, minutes, work, config)
         if "error" not in stream and stream["duration_s"] < 0.95 * minutes * 60:
             # The stream builder budgets 4.5 s per utterance; trimmed clips make it come out short.

@@ -448,7 +448,7 @@ def _relative(rows: Sequence[dict[str, Any]], data_info: dict[str, Any]) -> list
     ).resolve()  # the data line names it relative to the repository
     out = []
     for row in rows:
-        path = Path(row["path"])
+        path = Path(row["path"]).resolve()
         out.append(
             {**row, "path": str(path.relative_to(folder)) if path.is_relative_to(folder) else str(path)}
         )

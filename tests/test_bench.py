@@ -259,3 +259,16 @@ def test_daemon_bench_replays_the_stream(tiny: Path, tmp_path: Path) -> None:
     assert "recall" in result["stream"]
     assert json.loads((tmp_path / "daemon.json").read_text())["fast"]["audio_s"] > 10
     assert "| as fast as possible |" in daemon_bench.markdown(result)
+
+
+def test_bench_decides_as_the_installed_configuration() -> None:
+    import yaml
+
+    installed = yaml.safe_load((common.REPO / "etc" / "handd.yaml").read_text())
+    sections = common.installed_sections("trigger", "decision")
+    assert sections["trigger"] == installed["trigger"]
+    assert "enrollment" not in sections["decision"], "the wearer's enrollment file is not the bench's"
+    config = common.installed_config("trigger", "decision")
+    assert config.decision.threshold == installed["decision"]["threshold"]
+    assert config.trigger.vad == installed["trigger"]["vad"]
+    assert common.shown(common.MODELS / "kws.tflite") == "models/kws.tflite"
