@@ -174,10 +174,10 @@ def test_handctl_drives_the_daemon_then_sigterm_relaxes_everything(
     _raw(path, b'{"op": "stop"')  # leaves mid-request: nothing is executed
     after = status(path)
     assert after["state"] == "armed"
-    # The looped demo recording goes on while armed: a word heard since arming may move the hand (the
-    # encoder model hears most of them); the junk above may not.
-    last = after.get("last_command") or {}
-    heard_since = last.get("audio_t", -1.0) >= armed.get("audio_t", 0.0)
+    # The looped demo recording goes on while armed: a word the daemon acted on since arming may move the
+    # hand (the encoder model hears most of them; its window may have ended just before the arm while it was
+    # still being classified); the junk above may not, and it records no command.
+    heard_since = after.get("last_command") is not None and after["last_command"] != armed.get("last_command")
     assert after["pose"] == [0.0] * 5 or heard_since, (after, armed)
 
     sent = time.monotonic()

@@ -159,7 +159,10 @@ def test_a_log_pipe_closed_mid_run_never_stops_the_relax(folder: Path) -> None:
         assert b'"event": "ready"' in reader.data  # the log worked until then
         assert handctl(daemon.sock, "override", "two").returncode == 0  # records now hit a broken pipe
         assert wait_until(lambda: status(daemon.sock)["counters"]["log_errors"] > 0)
-        assert _board(record)["B"] == 0 and _board(record)["A"] > 0  # the hand still follows requests
+        # the hand still follows requests (the actuator ramps: wait for it to arrive)
+        assert wait_until(lambda: _board(record).get("B") == 0 and _board(record).get("A", 0) > 0), _board(
+            record
+        )
     finally:
         code = daemon.stop()
         reader.close()
