@@ -23,6 +23,7 @@ import json
 import os
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from collections.abc import Iterator
@@ -86,9 +87,17 @@ class Timings:
 _RUNTIME_CHATTER = ("INFO: Created TensorFlow Lite XNNPACK delegate for CPU.",)
 
 
+_FD2_LOCK = threading.Lock()  # one capture at a time: two interleaved dup2s would leave fd 2 on a temp file
+
+
 @contextlib.contextmanager
 def _runtime_chatter_dropped() -> Iterator[None]:
     """Run the block with file descriptor 2 captured; pass on every line but LiteRT's known INFO chatter."""
+    with _FD2_LOCK:
+        yield from _captured_fd2()
+
+
+def _captured_fd2() -> Iterator[None]:
     try:
         sys.stderr.flush()
         saved = os.dup(2)
