@@ -103,12 +103,10 @@ from handd.listen import enroll_store
 sys.path.insert(0, {tests!r})
 from test_enroll_store import payload
 path = {path!r}
-counter = int(open(path + ".counter").read()) if __import__("os").path.exists(path + ".counter") else 0
+counter = int(enroll_store.load(path, {sha!r})["counter"])  # the store itself says how far the last writer got
 while True:
     counter += 1
     enroll_store.save(path, payload(counter, size=300))
-    with open(path + ".counter", "w") as handle:
-        handle.write(str(counter))
     print(counter, flush=True)
 """
 
@@ -117,7 +115,7 @@ while True:
 def test_the_store_survives_a_kill_at_any_point(tmp_path: Path) -> None:
     path = tmp_path / "enrollment.json"
     enroll_store.save(path, payload(0, size=300))
-    script = WRITER.format(tests=str(Path(__file__).parent), path=str(path))
+    script = WRITER.format(tests=str(Path(__file__).parent), path=str(path), sha=SHA)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]), *sys.path])}
     rng = random.Random(15)
     last = 0
@@ -125,7 +123,8 @@ def test_the_store_survives_a_kill_at_any_point(tmp_path: Path) -> None:
     for _ in range(15):
         writer = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, env=env)
         assert writer.stdout is not None
-        writer.stdout.readline()  # it has written once: every kill below lands in a later write
+        first = writer.stdout.readline()  # it has written once: every kill below lands in a later write
+        assert first.strip().isdigit(), f"the writer died before its first save (exit {writer.poll()})"
         time.sleep(rng.uniform(0.0, 0.05))
         writer.send_signal(signal.SIGKILL)
         writer.wait()

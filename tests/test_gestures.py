@@ -139,6 +139,24 @@ def test_disarm_keeps_the_pose() -> None:
     assert machine.pose == FIST
 
 
+def test_a_word_heard_before_a_state_change_moves_nothing() -> None:
+    machine = GestureMachine()
+    assert machine.arm(5.0).state == "armed"  # `handctl arm` while a window ending at 4.9 s is classified
+    late = machine.word("zero", 4.9)
+    assert (late.pose, late.accepted) == (None, False)
+    assert "before the change to armed at 5.000 s" in late.reason
+    assert machine.word("zero", 5.0).pose == FIST  # a word heard from the arm on applies
+    machine.disarm(6.0)
+    assert machine.word("on", 5.5).accepted is False  # a stale "on" does not undo the technician's disarm
+    assert machine.state == "disarmed"
+    machine.arm(7.0)
+    off = machine.word("off", 6.5)  # `off` relaxes (and disarms) whenever it was heard: the safe direction
+    assert (off.pose, off.state, machine.changed_t) == (RELAXED, "disarmed", 7.0)
+    machine.arm(7.5)
+    assert machine.override("two", 8.0).accepted and machine.release(9.0).state == "armed"
+    assert machine.word("five", 8.5).pose is None  # spoken during the override, which ignored it
+
+
 def test_start_state_stopped_needs_arm() -> None:
     machine = GestureMachine(GestureSettings(start_state="stopped"))
     assert machine.word("on", 0.0).accepted is False
@@ -224,6 +242,19 @@ class GestureRules(RuleBasedStateMachine):
         if result.accepted:
             assert result.pose == RELAXED
             self.override_pose = None
+
+    @rule(word=st.sampled_from(WORDS))
+    def say_late(self, word: str) -> None:
+        """A word whose window ended before the last state change, decided only now."""
+        before = (self.machine.state, self.machine.changed_t)
+        result = self.machine.word(word, self.machine.changed_t - 0.25)
+        self.apply(result.pose)
+        if word != "off" and self.machine.changed_t > 0.0:
+            assert result.pose is None and not result.accepted, "a word from before a change never moves"
+            assert (self.machine.state, self.machine.changed_t) == before, "nor changes the state"
+        if word == "off":
+            assert result.pose == RELAXED, "off always relaxes"
+            self.override_pose = None if before[0] == "override" else self.override_pose
 
     @rule()
     def arm(self) -> None:

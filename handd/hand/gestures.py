@@ -17,6 +17,9 @@ Rules that hold in every state:
 - `disarm` keeps the current pose (a grip can be held while the wearer talks freely); `off` relaxes.
 - `clear_fault` goes to `disarmed` (or back to `stopped` if a stop was requested during the fault), never
   straight to `armed`: after a hardware fault the wearer re-arms on purpose.
+- A word heard before the last state change (its audio time ``now`` precedes it) moves nothing: `off`
+  still relaxes, every other word is refused. A window still being classified when `handctl arm`,
+  `disarm` or `release` lands, or when "on" arms, belongs to the state it was spoken in, not the new one.
 
 `GestureMachine` is pure and synchronous: every method takes the audio time ``now`` and returns a
 `GestureResult`. A refused request has ``accepted=False`` and a ``reason`` the control socket sends back.
@@ -114,6 +117,10 @@ class GestureMachine:
         s = self.settings
         if w in s.off_words:
             return self._off(w, now)
+        if now < self.changed_t:
+            return self._refuse(
+                f"{w!r} ignored: heard at {now:.3f} s, before the change to {self.state} at {self.changed_t:.3f} s"
+            )
         if self.state == "stopped":
             return self._refuse(f"{w!r} ignored: stopped, only `arm` resumes")
         if self.state == "fault":
@@ -229,7 +236,7 @@ class GestureMachine:
     def _go(self, state: State, now: float, pose: tuple[float, ...] | None, reason: str) -> GestureResult:
         if state != self.state:
             self.state = state
-            self.changed_t = now
+            self.changed_t = max(self.changed_t, now)  # a late `off` does not move the change back in time
         return self._ok(pose, reason)
 
     def _ok(self, pose: tuple[float, ...] | None, reason: str) -> GestureResult:
