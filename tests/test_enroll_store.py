@@ -103,7 +103,7 @@ from handd.listen import enroll_store
 sys.path.insert(0, {tests!r})
 from test_enroll_store import payload
 path = {path!r}
-counter = int(enroll_store.load(path, {sha!r})["counter"])  # the store itself says how far the last writer got
+counter = int(enroll_store.load(path, {sha!r})["counter"])  # the store says how far the last writer got
 while True:
     counter += 1
     enroll_store.save(path, payload(counter, size=300))

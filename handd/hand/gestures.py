@@ -119,7 +119,8 @@ class GestureMachine:
             return self._off(w, now)
         if now < self.changed_t:
             return self._refuse(
-                f"{w!r} ignored: heard at {now:.3f} s, before the change to {self.state} at {self.changed_t:.3f} s"
+                f"{w!r} ignored: heard at {now:.3f} s, "
+                f"before the change to {self.state} at {self.changed_t:.3f} s"
             )
         if self.state == "stopped":
             return self._refuse(f"{w!r} ignored: stopped, only `arm` resumes")
