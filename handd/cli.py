@@ -14,6 +14,24 @@ from pathlib import Path
 
 from handd import __version__
 
+LEVER_NAMES = (
+    "shipped",
+    "prototypes",
+    "no-false-target",
+    "rise-1",
+    "false-0.5",
+    "gate-0.4",
+    "near-other",
+    "verifier",
+    "verifier-1",
+    "verifier--1",
+    "verifier-2",
+    "prototypes-verifier",
+    "boost20-verifier",
+)
+"""`handd eval enroll --lever` names: `handd.learn.enroll_eval.LEVERS` (not imported here: a test keeps
+the two alike)."""
+
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
@@ -146,8 +164,17 @@ def _parser() -> argparse.ArgumentParser:
         "--lever",
         action="append",
         default=None,
-        choices=("shipped", "prototypes", "no-false-target", "false-0.5", "gate-0.4", "near-other"),
+        choices=LEVER_NAMES,
         help="also measure these enrollment options (repeatable; handd.learn.enroll_eval.LEVERS)",
+    )
+    enroll_eval.add_argument(
+        "--split",
+        choices=("test", "val"),
+        default="test",
+        help="val: where levers are chosen (each half of the validation speakers against the other)",
+    )
+    enroll_eval.add_argument(
+        "--free-clips", type=int, default=6, help="the wearer's other-word clips used as free speech"
     )
     enroll_eval.add_argument("--cache", type=Path, default=Path("cache"))
     enroll_eval.add_argument(
@@ -364,6 +391,8 @@ def _eval_enroll(args: argparse.Namespace) -> int:
         args.cache,
         args.write_bank,
         levers=tuple(args.lever or ()),
+        split=args.split,
+        free_clips=args.free_clips,
     )
 
 

@@ -6,8 +6,18 @@ from pathlib import Path
 
 import numpy as np
 
+from handd.cli import LEVER_NAMES
 from handd.learn.data import Clip
-from handd.learn.enroll_eval import Table, eer, markdown, protocol, summarize
+from handd.learn.enroll_eval import (
+    LEVERS,
+    Table,
+    eer,
+    markdown,
+    protocol,
+    speaker_fold,
+    summarize,
+    validation_folds,
+)
 from handd.listen.classifier import LABELS
 
 RNG = np.random.default_rng(3)
@@ -53,3 +63,23 @@ def test_the_protocol_enrols_qualifying_speakers_only() -> None:
     assert summary["k=5 model"]["speakers"] == 1
     assert summary["k=5 model"]["recall_after"] >= summary["k=5 model"]["recall_before"]
     assert "| k=5 model | 1 |" in markdown(summary, {1: 3, 3: 2, 5: 1}, "synthetic")
+
+
+def test_validation_folds_test_each_half_against_a_bank_of_the_other() -> None:
+    speakers = {f"s{i}": {"two": 4, "three": 4, "unknown": 6} for i in range(8)}
+    val = table(speakers)
+    folds = {s: speaker_fold(s) for s in speakers}
+    assert set(folds.values()) == {0, 1} and folds == {s: speaker_fold(s) for s in speakers}
+    rows = validation_folds(val, reps=1)
+    assert {r["speaker"] for r in rows} == set(speakers)
+    in_fold = np.array([folds[s] == 0 for s in val.speakers()])
+    half = val.subset(in_fold)
+    assert set(half.speakers()) == {s for s, f in folds.items() if f == 0}
+    assert len(half.clips) == len(half.scores) == len(half.voices["model"]) == int(in_fold.sum())
+    alone = protocol(half, val.subset(~in_fold), reps=1)  # the first half, against the second
+    timeless = [{k: v for k, v in r.items() if k != "fit_s"} for r in rows if folds[r["speaker"]] == 0]
+    assert timeless == [{k: v for k, v in r.items() if k != "fit_s"} for r in alone]
+
+
+def test_the_cli_offers_every_lever() -> None:
+    assert tuple(LEVERS) == LEVER_NAMES

@@ -205,3 +205,67 @@ def test_the_false_accept_target_holds_on_the_bank_and_the_levers_round_trip() -
     assert np.allclose(
         again.adapt_many(scores, embeddings), enrollment.adapt_many(scores, embeddings), atol=1e-4
     )
+
+
+def confusable(n: int, voice: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Another word that sounds like "two" (as "forward" does "four"): near it in the embedding, and the
+    general model takes it for "two" at 0.95, well over the threshold."""
+    away = WORDS["unknown"] * 1.2
+    embeddings = np.stack(
+        [WORDS["two"] + away + voice + RNG.normal(scale=0.3, size=DIM) for _ in range(n)]
+    ).astype(np.float32)
+    return embeddings, unsure("two", n, 0.95)
+
+
+def test_the_verifier_turns_away_a_confusable_word_and_keeps_the_wearers() -> None:
+    plain = bank()
+    near, near_scores = confusable(10, RNG.normal(size=DIM) * 0.8)  # a validation speaker's confusions
+    negatives = Negatives(
+        np.concatenate([plain.embeddings, near]),
+        np.concatenate([plain.scores, near_scores]),
+        None,
+        np.concatenate([np.repeat(np.arange(len(LABELS)), 20), np.full(10, LABELS.index("unknown"))]),
+    )
+    options = dict(
+        labels=LABELS,
+        model_sha256="f" * 64,
+        take_scores={w: list(unsure(w, 5)) for w in ("two", "three")},
+        other_speech=list(embed("unknown", WEARER, 4)),
+        other_scores=list(unsure("unknown", 4, 0.6)),
+        bank=negatives,
+        max_false=None,  # the rise of unknown is another lever: this is the verifier alone
+    )
+    takes = {w: list(embed(w, WEARER, 5)) for w in ("two", "three")}
+    without = fit(takes, verifier=None, **options)  # type: ignore[arg-type]
+    verified = fit(takes, verifier=0.0, **options)  # type: ignore[arg-type]
+    assert verified.words["two"].head is not None and without.words["two"].head is None
+    test, test_scores = confusable(40, RNG.normal(size=DIM) * 0.8)  # another speaker's, never seen
+
+    def accepted(enrollment: Enrollment, scores: np.ndarray, embeddings: np.ndarray) -> float:
+        adapted = enrollment.adapt_many(scores, embeddings)
+        return float(np.mean((adapted.argmax(1) == LABELS.index("two")) & (adapted.max(1) >= 0.7)))
+
+    assert accepted(without, test_scores, test) >= 0.9  # the lift alone leaves the model's mistake
+    assert accepted(verified, test_scores, test) <= 0.1
+    wearer = embed("two", WEARER, 40)
+    assert accepted(verified, unsure("two", 40), wearer) >= 0.9  # the wearer's own are still lifted
+    assert accepted(verified, unsure("two", 40, 0.95), wearer) >= 0.9
+    again = Enrollment.from_payload(verified.to_payload())
+    assert again.verifier == 0.0 and again.words["two"].head is not None
+    assert np.allclose(again.adapt_many(test_scores, test), verified.adapt_many(test_scores, test), atol=1e-4)
+    payload = verified.to_payload()
+    payload["words"]["two"]["head"] = payload["words"]["two"]["head"][:-1]
+    with pytest.raises(EnrollmentError, match="verifier does not fit"):
+        Enrollment.from_payload(payload, "e.json")
+
+
+def test_a_word_gets_a_verifier_from_three_takes() -> None:
+    enrollment = fit(
+        {"two": list(embed("two", WEARER, 3)), "three": list(embed("three", WEARER, 2))},
+        labels=LABELS,
+        model_sha256="f" * 64,
+        bank=bank(),
+    )
+    assert enrollment.verifier == 0.0  # on by default
+    assert enrollment.words["two"].head is not None
+    assert enrollment.words["three"].head is None  # two takes: the lift alone

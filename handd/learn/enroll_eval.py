@@ -46,13 +46,22 @@ UNKNOWN = LABELS.index("unknown")
 THRESHOLD = 0.7
 KS = (1, 2, 3, 4, 5)
 SHIPPED = "shipped"
+OFF = {"verifier": None, "max_false": None, "gate": None, "demote_near_other": False}
+RISE = {**OFF, "boost": 20.0, "max_false": 0.01}  # the default until the verifier: boost 20, unknown risen
 LEVERS: dict[str, dict[str, Any]] = {
     SHIPPED: {},  # `enrollment.fit`'s defaults: what the daemon and `handd enroll` do
-    "prototypes": {"boost": 10.0, "max_false": None},  # the first version: lift only, general's rate
-    "no-false-target": {"max_false": None},
-    "false-0.5": {"max_false": 0.005},
-    "gate-0.4": {"gate": 0.4},
-    "near-other": {"demote_near_other": True},
+    "prototypes": {**OFF, "boost": 10.0},  # the first version: lift only, the general model's rate
+    "no-false-target": {**OFF, "boost": 20.0},
+    "rise-1": RISE,
+    "false-0.5": {**RISE, "max_false": 0.005},
+    "gate-0.4": {**RISE, "gate": 0.4},
+    "near-other": {**RISE, "demote_near_other": True},
+    "verifier": {**RISE, "verifier": 0.0},  # the rise with a verifier per word
+    "verifier-1": {**RISE, "verifier": 1.0},
+    "verifier--1": {**RISE, "verifier": -1.0},
+    "verifier-2": {**RISE, "verifier": 2.0},
+    "prototypes-verifier": {**OFF, "boost": 10.0, "verifier": 0.0},  # the default since the verifier
+    "boost20-verifier": {**OFF, "boost": 20.0, "verifier": 0.0},
 }
 """`enrollment.fit` options measured against each other (``handd eval enroll --lever NAME``)."""
 
@@ -72,6 +81,43 @@ class Table:
 
     def speakers(self) -> npt.NDArray[Any]:
         return np.array([c.speaker for c in self.clips], object)
+
+    def subset(self, rows: npt.NDArray[np.bool_]) -> Table:
+        """The table's clips where ``rows`` is true (speaker vectors only where they cover every clip)."""
+        index = np.flatnonzero(rows)
+        voices = {name: v[index] for name, v in self.voices.items() if len(v) == len(self.clips)}
+        return Table([self.clips[i] for i in index], self.scores[index], self.embeddings[index], voices)
+
+
+def speaker_fold(speaker: str) -> int:
+    """0 or 1: the validation speakers' two halves (by a hash of the name, so any reader agrees)."""
+    return hashlib.sha1(speaker.encode()).digest()[0] % 2
+
+
+def validation_folds(
+    val: Table,
+    reps: int,
+    options: Mapping[str, Any] | None = None,
+    lever: str = SHIPPED,
+    encoders: Sequence[str] | None = None,
+    free_clips: int = 6,
+) -> list[dict[str, Any]]:
+    """The protocol on the validation speakers, where levers are chosen: each half of them enrols and is
+    tested against a bank of the other half, so no figure counts a window the calibration (or a verifier)
+    was fitted on."""
+    folds = np.array([speaker_fold(s) for s in val.speakers()])
+    rows: list[dict[str, Any]] = []
+    for fold in (0, 1):
+        rows += protocol(
+            val.subset(folds == fold),
+            val.subset(folds != fold),
+            reps=reps,
+            options=options,
+            lever=lever,
+            encoders=encoders,
+            free_clips=free_clips,
+        )
+    return rows
 
 
 def _cache_key(tag: str, clips: Sequence[Clip], what: str) -> str:
@@ -483,6 +529,8 @@ def main(
     bank_out: Path | None = None,
     bank_voices: int = 300,
     levers: Sequence[str] = (),
+    split: str = "test",
+    free_clips: int = 6,
 ) -> int:
     try:
         model = Classifier.load(model_path or DEFAULT_MODEL, embedding=True)
@@ -491,15 +539,26 @@ def main(
         print(f"handd eval enroll: {error}", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
-    test = build_table(model, data.select("test"), cache, encoders)
-    bank = build_table(model, data.select("val"), cache, encoders, voice_clips=bank_voices)
-    if bank_out is not None:
-        print(f"bank: {write_bank(model, bank, bank_out)}", file=sys.stderr)
-    rows = protocol(test, bank, reps=reps)
+    if split == "val":  # choosing levers: halves of the validation speakers against each other
+        test = build_table(model, data.select("val"), cache, encoders)
+
+        def run(options: Mapping[str, Any] | None, lever: str, voice: Sequence[str] | None) -> Any:
+            return validation_folds(test, reps, options, lever, voice, free_clips)
+    else:
+        test = build_table(model, data.select("test"), cache, encoders)
+        bank = build_table(model, data.select("val"), cache, encoders, voice_clips=bank_voices)
+        if bank_out is not None:
+            print(f"bank: {write_bank(model, bank, bank_out)}", file=sys.stderr)
+
+        def run(options: Mapping[str, Any] | None, lever: str, voice: Sequence[str] | None) -> Any:
+            return protocol(
+                test, bank, reps=reps, options=options, lever=lever, encoders=voice, free_clips=free_clips
+            )
+
+    rows = run(None, SHIPPED, None)
     for lever in dict.fromkeys(levers):  # the other levers, with the daemon's voice encoder only
         if lever != SHIPPED:
-            voice = ["ge2e" if "ge2e" in test.voices else "model"]
-            rows += protocol(test, bank, reps=reps, options=LEVERS[lever], lever=lever, encoders=voice)
+            rows += run(LEVERS[lever], lever, ["ge2e" if "ge2e" in test.voices else "model"])
     labels, speakers = test.labels(), test.speakers()
     qualifying = {
         k: sum(
@@ -512,7 +571,8 @@ def main(
     summary = summarize(rows)
     (out / "enroll_rows.json").write_text(json.dumps(rows, indent=1))
     (out / "enroll_summary.json").write_text(json.dumps({"qualifying": qualifying, **summary}, indent=1))
-    (out / "ENROLL.md").write_text(markdown(summary, qualifying, f"{model.model_path.name}, test speakers"))
+    title = f"{model.model_path.name}, {'validation' if split == 'val' else 'test'} speakers"
+    (out / "ENROLL.md").write_text(markdown(summary, qualifying, title))
     plots(rows, test, out)
     print(markdown(summary, qualifying, model.model_path.name))
     return 0

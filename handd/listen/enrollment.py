@@ -11,10 +11,16 @@ What an enrollment holds (all from the model's own embedding of each 1 s window,
   are not accepted as that word more often than the general model accepts them, at the decision threshold;
   so the adaptation lifts the wearer's word where the model hesitated and never makes another word pass
   more often on those negatives;
+- per word with at least `VERIFIER_MIN_TAKES` takes, a verifier: a logistic head (numpy, Newton's method)
+  on the embedding and the general scores, the wearer's takes against every negative that is not the word;
+  the word is demoted in a window whose head log-odds are below `VERIFIER`, so a window the general model
+  takes for the word but that does not look like the wearer's take of it (another word, another voice's
+  confusion) is not lifted into a command;
 - a voice profile (the mean of the wearer's speaker embeddings) and its match threshold, for owner-only.
 
 A word without takes keeps the general model's score. `fit` takes seconds at most (a few hundred
-similarities per candidate onset), `adapt` a few dot products per window.
+similarities per candidate onset, a few Newton steps per verifier: 2.2 s for 8 words on one x86 thread),
+`adapt` a few dot products per window.
 """
 
 from __future__ import annotations
@@ -32,16 +38,29 @@ from handd.errors import EnrollmentError
 
 FloatArray = npt.NDArray[np.float32]
 VERSION = 1
-BOOST = 20.0
-"""Log-score gain per unit of cosine similarity above the onset (chosen on the validation speakers)."""
+BOOST = 10.0
+"""Log-score gain per unit of cosine similarity above the onset (chosen on the validation speakers, each
+half against a bank of the other: docs/ENROLL.md)."""
 DEMOTE = 10.0
 """Log-score loss per unit of cosine similarity below the gate (the gate and near-other levers, off)."""
 MAX_FALSE = 0.01
-"""The false-accept rate on the bank's unknown windows that an enrollment holds (issue 15's target;
-chosen with `BOOST` on the validation speakers, docs/ENROLL.md)."""
+"""The ``max_false`` lever (off by default): the false-accept rate on the bank's unknown windows to which
+``unknown`` is risen. On the validation halves the rise cost the wearer recall wherever the bank accepted
+more than this (a bank of other voices says little about the wearer's), so `VERIFIER` does the work."""
 TAU_GRID: tuple[float, ...] = tuple(round(0.2 + 0.025 * i, 3) for i in range(33))  # 0.2 .. 1.0
 SCORE_FLOOR = 1e-4
 OFFSET_GRID: tuple[float, ...] = tuple(0.25 * i for i in range(25))  # 0 .. 6
+VERIFIER = 0.0
+"""Per enrolled word, the log-odds of its verifier below which the word is demoted (chosen on the
+validation halves: docs/ENROLL.md)."""
+VERIFIER_L2 = 1.0
+"""L2 penalty of a word's verifier (logistic regression on the centred unit embedding and log-scores)."""
+VERIFIER_POSITIVE_WEIGHT = 50.0
+"""Each take counts this many times against one negative in its verifier's loss (5 takes against ~1000)."""
+VERIFIER_ITERATIONS = 12
+VERIFIER_MIN_TAKES = 3
+"""A word gets a verifier only with this many takes (the guided flow's minimum): one or two takes make a
+head that turns away the wearer's own word (measured: docs/ENROLL.md)."""
 VOICE_FALSE_ACCEPT = 0.05
 """Owner-only's voice threshold is set where this share of the bank's other voices would pass ..."""
 OWNER_MISS = 0.02
@@ -102,6 +121,9 @@ class WordModel:
     takes: FloatArray
     """(n, d) the takes' centred, unit embeddings."""
     tau: float
+    head: FloatArray | None = None
+    """The word's verifier (the ``verifier`` lever): logistic weights on `_head_features` and a bias; its
+    log-odds say how much a window looks like the wearer's take of this word rather than anything else."""
 
 
 @dataclass(frozen=True)
@@ -129,6 +151,9 @@ class Enrollment:
     """Added to ``unknown``'s log-score (calibrated on the bank's unknown windows: `fit`'s ``max_false``)."""
     demote: float = DEMOTE
     """Log-score loss per unit of cosine similarity below the gate (or behind a free-speech window)."""
+    verifier: float | None = None
+    """An enrolled word is demoted by ``demote`` per unit of its verifier's log-odds below this (None:
+    off; a word without a head, fewer than `VERIFIER_MIN_TAKES` takes, is not)."""
 
     def adapt(self, scores: npt.NDArray[Any], embedding: npt.NDArray[Any]) -> FloatArray:
         """Adapted probabilities (in `labels` order) for one window."""
@@ -143,6 +168,13 @@ class Enrollment:
             word: _lift(self._matches(z, model.takes), model.tau, self._levers(), self._own_match(z))
             for word, model in self.words.items()
         }
+        if self.verifier is not None:
+            features = _head_features(z, scores)
+            for word, model in self.words.items():
+                if model.head is not None:
+                    lifts[word] = lifts[word] - self.demote * np.maximum(
+                        0.0, self.verifier - _head_logodds(features, model.head)
+                    )
         return _apply(scores, lifts, self.labels, self.unknown_offset)
 
     def _levers(self) -> _Levers:
@@ -186,10 +218,15 @@ class Enrollment:
             "gate": self.gate,
             "demote": self.demote,
             "unknown_offset": self.unknown_offset,
+            "verifier": self.verifier,
             "own_other": None if self.own_other is None else [_floats(row) for row in self.own_other],
             "center": _floats(self.center),
             "words": {
-                word: {"tau": model.tau, "takes": [_floats(row) for row in model.takes]}
+                word: {
+                    "tau": model.tau,
+                    "takes": [_floats(row) for row in model.takes],
+                    **({} if model.head is None else {"head": _floats(model.head)}),
+                }
                 for word, model in self.words.items()
             },
             "voice": None
@@ -219,7 +256,12 @@ class Enrollment:
                 takes = np.asarray(entry["takes"], np.float32)
                 if takes.ndim != 2 or takes.shape[1] != center.shape[0] or takes.shape[0] == 0:
                     raise EnrollmentError(path, f"word {word!r}: takes do not fit the embedding")
-                words[word] = WordModel(_normalize(takes), float(entry["tau"]))
+                head = None
+                if entry.get("head") is not None:
+                    head = np.asarray(entry["head"], np.float32)
+                    if head.shape != (center.shape[0] + len(labels) + 1,):
+                        raise EnrollmentError(path, f"word {word!r}: verifier does not fit the embedding")
+                words[word] = WordModel(_normalize(takes), float(entry["tau"]), head)
             voice = None
             if payload.get("voice") is not None:
                 entry = payload["voice"]
@@ -235,7 +277,9 @@ class Enrollment:
                 own_other = np.asarray(payload["own_other"], np.float32).reshape(-1, center.shape[0])
                 own_other = _normalize(own_other)
             gate = payload.get("gate")
+            verifier = payload.get("verifier")
             return cls(
+                verifier=None if verifier is None else float(verifier),
                 gate=None if gate is None else float(gate),
                 demote=float(payload.get("demote", DEMOTE)),
                 unknown_offset=float(payload.get("unknown_offset", 0.0)),
@@ -276,6 +320,43 @@ def _lift(
     if own_match is not None:
         lift -= levers.demote * np.maximum(0.0, own_match - match)
     return lift
+
+
+def _head_features(z: FloatArray, scores: npt.NDArray[Any]) -> FloatArray:
+    """A verifier's input: the centred unit embedding and the general model's log-scores (scaled to
+    about the embedding's range)."""
+    logs = np.log(np.clip(np.asarray(scores, np.float32), SCORE_FLOOR, 1.0)) / 10.0
+    features: FloatArray = np.hstack([z, logs]).astype(np.float32)
+    return features
+
+
+def _head_logodds(features: FloatArray, head: FloatArray) -> npt.NDArray[np.float64]:
+    logodds: npt.NDArray[np.float64] = features.astype(np.float64) @ head[:-1] + float(head[-1])
+    return logodds
+
+
+def _fit_head(
+    features: FloatArray, positive: npt.NDArray[np.bool_], l2: float, positive_weight: float
+) -> FloatArray:
+    """Weighted L2 logistic regression by Newton's method (a few iterations of a (d+1)-square solve):
+    the takes (weighted) against the negatives. numpy only; about 0.1-0.3 s a word for d = 777."""
+    x = np.hstack([features.astype(np.float64), np.ones((len(features), 1))])
+    y = positive.astype(np.float64)
+    weight = np.where(positive, positive_weight, 1.0)
+    penalty = np.full(x.shape[1], l2)
+    penalty[-1] = 1e-6  # the bias is not shrunk
+    theta = np.zeros(x.shape[1])
+    for _ in range(VERIFIER_ITERATIONS):
+        s = 1.0 / (1.0 + np.exp(-np.clip(x @ theta, -30.0, 30.0)))
+        gradient = x.T @ (weight * (s - y)) + penalty * theta
+        hessian = (x * (weight * s * (1.0 - s))[:, None]).T @ x
+        hessian[np.diag_indices_from(hessian)] += penalty
+        step = np.linalg.solve(hessian, gradient)
+        theta -= step
+        if float(np.abs(step).max()) < 1e-4:
+            break
+    head: FloatArray = theta.astype(np.float32)
+    return head
 
 
 def _apply(
@@ -321,7 +402,9 @@ def fit(
     gate: float | None = None,
     demote_near_other: bool = False,
     demote: float = DEMOTE,
-    max_false: float | None = MAX_FALSE,
+    max_false: float | None = None,
+    verifier: float | None = VERIFIER,
+    verifier_l2: float = VERIFIER_L2,
 ) -> Enrollment:
     """An enrollment from the wearer's takes (word -> embeddings) and what calibrates it.
 
@@ -335,7 +418,9 @@ def fit(
     Levers (docs/ENROLL.md measures each): ``gate`` demotes an enrolled word in windows whose match to its
     nearest take is below it; ``demote_near_other`` demotes it in windows nearer to one of the wearer's
     non-command windows than to its nearest take; ``max_false`` raises ``unknown`` until no more than that
-    share of the bank's unknown windows (and the wearer's other speech) is accepted as a command.
+    share of the bank's unknown windows (and the wearer's other speech) is accepted as a command;
+    ``verifier`` fits each enrolled word a logistic head (its takes against every calibration negative
+    that is not that word) and demotes the word in a window whose head log-odds are below it.
     """
     started = time.perf_counter()
     labels = tuple(labels)
@@ -425,7 +510,16 @@ def fit(
             if int(np.sum(_decide(probs, threshold, unknown) == column)) <= allowed:
                 chosen = tau
                 break
-        models[word] = WordModel(models[word].takes, chosen)
+        head = None
+        if verifier is not None and keep.any() and len(models[word].takes) >= VERIFIER_MIN_TAKES:
+            # the word's verifier: its takes against every negative that is not this word
+            takes_p = _take_probabilities(take_scores, word, len(models[word].takes), n_labels)
+            features = _head_features(
+                np.concatenate([models[word].takes, z[keep]]), np.concatenate([takes_p, negatives_p[keep]])
+            )
+            positive = np.arange(len(features)) < len(models[word].takes)
+            head = _fit_head(features, positive, verifier_l2, VERIFIER_POSITIVE_WEIGHT)
+        models[word] = WordModel(models[word].takes, chosen, head)
         calibration[word] = {"tau": chosen, "negatives": int(keep.sum()), "accepted_by_model": allowed}
 
     voice = None
@@ -453,7 +547,19 @@ def fit(
         own_other=own_units,
         unknown_offset=offset,
         demote=demote,
+        verifier=verifier,
     )
+
+
+def _take_probabilities(
+    take_scores: Mapping[str, Sequence[npt.NDArray[Any]]] | None, word: str, n: int, n_labels: int
+) -> FloatArray:
+    """The general model's scores of a word's takes; without them, flat scores (the verifier then leans on
+    the embedding alone)."""
+    scored = np.asarray(list((take_scores or {}).get(word, ())), np.float32).reshape(-1, n_labels)
+    if len(scored) == n:
+        return scored
+    return np.full((n, n_labels), 1.0 / n_labels, np.float32)
 
 
 def _voice_profile(windows: FloatArray, encoder: str, bank: Negatives | None) -> VoiceProfile:
