@@ -78,11 +78,14 @@ step() {
 
 qemu_major() { "$1" --version 2>/dev/null | sed -n 's/^qemu-aarch64 version \([0-9]*\).*/\1/p'; }
 
+# The qemu-aarch64 on PATH, or nothing (status 0 either way: the callers assign it under set -e, and a fresh
+# machine has none yet).
 find_qemu() {
     local candidate
     for candidate in qemu-aarch64-static qemu-aarch64; do
-        command -v "$candidate" >/dev/null && { command -v "$candidate"; return; }
+        command -v "$candidate" >/dev/null && { command -v "$candidate"; return 0; }
     done
+    return 0
 }
 
 host_tools() {
@@ -410,7 +413,7 @@ run_tests() {
 
 summarize() {
     {
-        echo "make test-aarch64 ($mode), $(date -u +%Y-%m-%dT%H:%MZ), $(nproc) cores"
+        echo "make test-aarch64 ($mode), $(date -u +%Y-%m-%dT%H:%MZ), $(getconf _NPROCESSORS_ONLN) cores"  # not nproc: it follows OMP_NUM_THREADS
         printf '%s\n' "${summary[@]}"
     } | tee "$cache/last-run.txt"
 }

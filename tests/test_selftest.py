@@ -11,11 +11,18 @@ import json
 import os
 import subprocess
 import sys
+import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
+from test_capture import FakeBackend, _blocks
 
+from handd.config import Config, load_config
 from handd.listen.classifier import DEFAULT_MODEL
+from handd.selftest import check_audio
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -93,3 +100,71 @@ def test_selftest_reports_no_audio_and_a_missing_bus(tmp_path: Path) -> None:
     )
     assert "selftest: i2c: FAILED /dev/i2c-250 does not exist" in result.stdout
     assert "selftest: 2 failed" in result.stdout
+
+
+# -- the audio check's two budgets, against test_capture's fake PortAudio ------------------------------------
+
+
+@pytest.fixture
+def fake_pyaudio(monkeypatch: pytest.MonkeyPatch) -> Callable[[list[list[bytes] | str]], FakeBackend]:
+    """Installs a `FakeBackend` as the pyaudio module the capture stack imports."""
+
+    def install(sessions: list[list[bytes] | str]) -> FakeBackend:
+        backend = FakeBackend(sessions)
+        monkeypatch.setitem(sys.modules, "pyaudio", backend)
+        return backend
+
+    return install
+
+
+def _capture_config(tmp_path: Path) -> Config:
+    path = tmp_path / "handd.yaml"
+    path.write_text("audio: {capture: {device: USB, device_rate_hz: 16000}}\nhardware: {driver: simulated}\n")
+    return load_config(path)
+
+
+def test_a_slow_open_is_not_counted_as_silence(tmp_path: Path, fake_pyaudio: Any) -> None:
+    """Under emulation the first open (PortAudio's start, scipy.signal's import) took 21-130 s; the second of
+    audio after it came in a second. The read budget starts at the open."""
+    backend = fake_pyaudio([_blocks(range(10))])
+    backend.open_gate = threading.Event()
+    threading.Timer(0.6, backend.open_gate.set).start()
+    name, ok, detail = check_audio(_capture_config(tmp_path), open_timeout_s=10, read_timeout_s=0.4)
+    assert (name, ok) == ("audio", True), detail
+    opened_s = float(detail.split("opened in ")[1].split(" s")[0])
+    assert opened_s >= 0.5 and "1.0 s read in" in detail and detail.startswith("USB PnP Sound Device")
+
+
+def test_an_open_that_never_settles_fails_after_its_own_budget(tmp_path: Path, fake_pyaudio: Any) -> None:
+    backend = fake_pyaudio([_blocks(range(10))])
+    backend.open_gate = threading.Event()
+    try:
+        started = time.monotonic()
+        _name, ok, detail = check_audio(_capture_config(tmp_path), open_timeout_s=0.3, read_timeout_s=5)
+        assert time.monotonic() - started < 5  # the open budget, not the read budget after it
+        assert not ok and detail == "no audio: USB did not open within 0.3 s"
+    finally:
+        backend.open_gate.set()  # the abandoned open returns, and is closed in the background
+
+
+def test_a_failed_open_fails_at_once_with_its_reason(tmp_path: Path, fake_pyaudio: Any) -> None:
+    fake_pyaudio(["Device unavailable"] * 100)
+    started = time.monotonic()
+    _name, ok, detail = check_audio(_capture_config(tmp_path), open_timeout_s=30, read_timeout_s=30)
+    assert time.monotonic() - started < 10  # well inside its 30 s: not retried until a budget runs out
+    assert (
+        not ok
+        and detail.startswith("no audio: audio device 'USB': cannot open")
+        and "Device unavailable" in detail
+    )
+
+
+def test_an_open_device_that_stays_silent_fails_after_the_read_budget(
+    tmp_path: Path, fake_pyaudio: Any
+) -> None:
+    fake_pyaudio([_blocks(range(3))])  # 0.3 s, then nothing
+    _name, ok, detail = check_audio(_capture_config(tmp_path), open_timeout_s=10, read_timeout_s=0.5)
+    assert (
+        not ok
+        and detail == "no audio: 4800 samples in 0.5 s from USB PnP Sound Device: Audio (hw:1,0) (16000 Hz)"
+    )
