@@ -28,6 +28,10 @@ LEVER_NAMES = (
     "verifier-2",
     "prototypes-verifier",
     "boost20-verifier",
+    "prototypes-verifier-1",
+    "prototypes-verifier-2",
+    "verifier-others",
+    "verifier-others-5",
 )
 """`handd eval enroll --lever` names: `handd.learn.enroll_eval.LEVERS` (not imported here: a test keeps
 the two alike)."""

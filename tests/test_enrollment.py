@@ -269,3 +269,39 @@ def test_a_word_gets_a_verifier_from_three_takes() -> None:
     assert enrollment.verifier == 0.0  # on by default
     assert enrollment.words["two"].head is not None
     assert enrollment.words["three"].head is None  # two takes: the lift alone
+
+
+def test_the_banks_windows_of_a_word_keep_its_verifier_from_turning_away_other_ways_of_saying_it() -> None:
+    rng = np.random.default_rng(7)
+
+    def said(word: str, voice: np.ndarray, n: int) -> np.ndarray:
+        return (WORDS[word] + voice + rng.normal(scale=0.3, size=(n, DIM))).astype(np.float32)
+
+    rows = [(w, rng.normal(size=DIM) * 0.8) for w in LABELS for _ in range(6)]  # 6 voices a word
+    negatives = Negatives(
+        np.concatenate([said(w, voice, 4) for w, voice in rows]),
+        np.concatenate([unsure(w, 4, 0.9 if w != "unknown" else 0.6) for w, _ in rows]),
+        None,
+        np.repeat([LABELS.index(w) for w, _ in rows], 4),
+    )
+    words = ("two", "three")
+    options = dict(
+        labels=LABELS,
+        model_sha256="f" * 64,
+        take_scores={w: list(unsure(w, 3)) for w in words},
+        other_speech=list(said("unknown", WEARER, 4)),
+        other_scores=list(unsure("unknown", 4, 0.6)),
+        bank=negatives,
+    )
+    takes = {w: list(said(w, WEARER, 3)) for w in words}
+    # "two" as other voices say it, far from the wearer's three takes; the general model is sure of it
+    theirs = np.concatenate([said("two", rng.normal(size=DIM) * 1.5, 4) for _ in range(10)])
+
+    def accepted(enrollment: Enrollment) -> float:
+        adapted = enrollment.adapt_many(unsure("two", len(theirs), 0.9), theirs)
+        return float(np.mean((adapted.argmax(1) == LABELS.index("two")) & (adapted.max(1) >= 0.7)))
+
+    takes_only = fit(takes, verifier_others=0.0, **options)  # type: ignore[arg-type]
+    with_bank = fit(takes, **options)  # type: ignore[arg-type]
+    assert accepted(with_bank) >= 0.95
+    assert accepted(takes_only) <= accepted(with_bank) - 0.1

@@ -46,7 +46,7 @@ UNKNOWN = LABELS.index("unknown")
 THRESHOLD = 0.7
 KS = (1, 2, 3, 4, 5)
 SHIPPED = "shipped"
-OFF = {"verifier": None, "max_false": None, "gate": None, "demote_near_other": False}
+OFF = {"verifier": None, "verifier_others": 0.0, "max_false": None, "gate": None, "demote_near_other": False}
 RISE = {**OFF, "boost": 20.0, "max_false": 0.01}  # the default until the verifier: boost 20, unknown risen
 LEVERS: dict[str, dict[str, Any]] = {
     SHIPPED: {},  # `enrollment.fit`'s defaults: what the daemon and `handd enroll` do
@@ -60,8 +60,12 @@ LEVERS: dict[str, dict[str, Any]] = {
     "verifier-1": {**RISE, "verifier": 1.0},
     "verifier--1": {**RISE, "verifier": -1.0},
     "verifier-2": {**RISE, "verifier": 2.0},
-    "prototypes-verifier": {**OFF, "boost": 10.0, "verifier": 0.0},  # the default since the verifier
+    "prototypes-verifier": {**OFF, "boost": 10.0, "verifier": 0.0},  # the first verifier: takes only
     "boost20-verifier": {**OFF, "boost": 20.0, "verifier": 0.0},
+    "prototypes-verifier-1": {**OFF, "boost": 10.0, "verifier": 1.0},
+    "prototypes-verifier-2": {**OFF, "boost": 10.0, "verifier": 2.0},
+    "verifier-others": {**OFF, "boost": 10.0, "verifier": 0.0, "verifier_others": 1.0},  # the default
+    "verifier-others-5": {**OFF, "boost": 10.0, "verifier": 0.0, "verifier_others": 5.0},
 }
 """`enrollment.fit` options measured against each other (``handd eval enroll --lever NAME``)."""
 

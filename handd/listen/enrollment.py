@@ -19,7 +19,7 @@ What an enrollment holds (all from the model's own embedding of each 1 s window,
 - a voice profile (the mean of the wearer's speaker embeddings) and its match threshold, for owner-only.
 
 A word without takes keeps the general model's score. `fit` takes seconds at most (a few hundred
-similarities per candidate onset, a few Newton steps per verifier: 2.2 s for 8 words on one x86 thread),
+similarities per candidate onset, a few Newton steps per verifier: 2-6 s for 8 words on one x86 thread),
 `adapt` a few dot products per window.
 """
 
@@ -57,6 +57,10 @@ VERIFIER_L2 = 1.0
 """L2 penalty of a word's verifier (logistic regression on the centred unit embedding and log-scores)."""
 VERIFIER_POSITIVE_WEIGHT = 50.0
 """Each take counts this many times against one negative in its verifier's loss (5 takes against ~1000)."""
+VERIFIER_OTHERS = 1.0
+"""Weight of each of the bank's windows of a word among its verifier's positives (a take weighs
+`VERIFIER_POSITIVE_WEIGHT`): with them the head learns the word as well as the wearer's way of saying it,
+and a wearer whose held-out take differs from the few enrolled ones is not turned away (docs/ENROLL.md)."""
 VERIFIER_ITERATIONS = 12
 VERIFIER_MIN_TAKES = 3
 """A word gets a verifier only with this many takes (the guided flow's minimum): one or two takes make a
@@ -336,13 +340,12 @@ def _head_logodds(features: FloatArray, head: FloatArray) -> npt.NDArray[np.floa
 
 
 def _fit_head(
-    features: FloatArray, positive: npt.NDArray[np.bool_], l2: float, positive_weight: float
+    features: FloatArray, positive: npt.NDArray[np.bool_], l2: float, weight: npt.NDArray[np.float64]
 ) -> FloatArray:
     """Weighted L2 logistic regression by Newton's method (a few iterations of a (d+1)-square solve):
     the takes (weighted) against the negatives. numpy only; about 0.1-0.3 s a word for d = 777."""
     x = np.hstack([features.astype(np.float64), np.ones((len(features), 1))])
     y = positive.astype(np.float64)
-    weight = np.where(positive, positive_weight, 1.0)
     penalty = np.full(x.shape[1], l2)
     penalty[-1] = 1e-6  # the bias is not shrunk
     theta = np.zeros(x.shape[1])
@@ -405,6 +408,7 @@ def fit(
     max_false: float | None = None,
     verifier: float | None = VERIFIER,
     verifier_l2: float = VERIFIER_L2,
+    verifier_others: float = VERIFIER_OTHERS,
 ) -> Enrollment:
     """An enrollment from the wearer's takes (word -> embeddings) and what calibrates it.
 
@@ -420,7 +424,8 @@ def fit(
     non-command windows than to its nearest take; ``max_false`` raises ``unknown`` until no more than that
     share of the bank's unknown windows (and the wearer's other speech) is accepted as a command;
     ``verifier`` fits each enrolled word a logistic head (its takes against every calibration negative
-    that is not that word) and demotes the word in a window whose head log-odds are below it.
+    that is not that word) and demotes the word in a window whose head log-odds are below it; with
+    ``verifier_others`` the bank's windows of the word join its positives at that weight each.
     """
     started = time.perf_counter()
     labels = tuple(labels)
@@ -468,6 +473,7 @@ def fit(
     negatives_p = np.concatenate(neg_p) if neg_p else np.zeros((0, n_labels), np.float32)
     negatives_label = np.concatenate(neg_label) if neg_label else np.zeros(0, np.int64)
     negatives_own = np.concatenate(neg_own) if neg_own else np.zeros(0, np.int64)
+    bank_rows = np.arange(len(negatives_label)) < (len(bank) if bank is not None else 0)
 
     models = {word: WordModel(_normalize(e - center), 1.0) for word, e in words.items()}
     own_units = _normalize(own_other - center) if demote_near_other and len(own_other) else None
@@ -514,11 +520,19 @@ def fit(
         if verifier is not None and keep.any() and len(models[word].takes) >= VERIFIER_MIN_TAKES:
             # the word's verifier: its takes against every negative that is not this word
             takes_p = _take_probabilities(take_scores, word, len(models[word].takes), n_labels)
+            n_takes = len(models[word].takes)
+            others = np.zeros(0, np.int64)
+            if verifier_others > 0:  # other speakers' windows of the word (the bank's), as weak positives
+                others = np.flatnonzero((negatives_label == column) & bank_rows)
             features = _head_features(
-                np.concatenate([models[word].takes, z[keep]]), np.concatenate([takes_p, negatives_p[keep]])
+                np.concatenate([models[word].takes, z[others], z[keep]]),
+                np.concatenate([takes_p, negatives_p[others], negatives_p[keep]]),
             )
-            positive = np.arange(len(features)) < len(models[word].takes)
-            head = _fit_head(features, positive, verifier_l2, VERIFIER_POSITIVE_WEIGHT)
+            positive = np.arange(len(features)) < n_takes + len(others)
+            weight = np.ones(len(features))
+            weight[:n_takes] = VERIFIER_POSITIVE_WEIGHT
+            weight[n_takes : n_takes + len(others)] = verifier_others
+            head = _fit_head(features, positive, verifier_l2, weight)
         models[word] = WordModel(models[word].takes, chosen, head)
         calibration[word] = {"tau": chosen, "negatives": int(keep.sum()), "accepted_by_model": allowed}
 
