@@ -7,6 +7,7 @@ second one.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import subprocess
@@ -21,6 +22,7 @@ import pytest
 from test_capture import FakeBackend, _blocks
 
 from handd.config import Config, load_config
+from handd.listen.capture import CaptureSettings, PyAudioSource
 from handd.listen.classifier import DEFAULT_MODEL
 from handd.selftest import check_audio
 
@@ -71,6 +73,14 @@ def test_devices_lists_the_capture_devices_and_marks_the_usb_one(tmp_path: Path)
     assert chosen["name"] == "usb_mic_test"
     text = _handd(tmp_path, "devices")
     assert "audio.capture.device 'USB'" in text.stdout and "* " in text.stdout
+    _assert_no_portaudio_noise(result.stderr + text.stderr)
+
+
+def _assert_no_portaudio_noise(stderr: str) -> None:
+    # PortAudio's JACK probe and ALSA's plugin probes print to fd 2 from C on every start (issue 16, item 7):
+    # handd starts PortAudio with that fd on /dev/null (capture.start_portaudio).
+    noisy = [line for line in stderr.splitlines() if "jack" in line.lower() or line.startswith("ALSA lib")]
+    assert not noisy, noisy
 
 
 def test_devices_fails_when_nothing_matches(tmp_path: Path) -> None:
@@ -88,6 +98,7 @@ def test_selftest_runs_the_model_and_reads_the_microphone(tmp_path: Path) -> Non
     assert any(line.startswith(f"selftest: model: ok {shipped} on ") for line in lines), lines
     assert any(line.startswith("selftest: audio: ok usb_mic_test") for line in lines), lines
     assert "selftest: all passed" in lines
+    _assert_no_portaudio_noise(result.stderr)
 
 
 def test_selftest_reports_no_audio_and_a_missing_bus(tmp_path: Path) -> None:
@@ -168,3 +179,34 @@ def test_an_open_device_that_stays_silent_fails_after_the_read_budget(
         not ok
         and detail == "no audio: 4800 samples in 0.5 s from USB PnP Sound Device: Audio (hw:1,0) (16000 Hz)"
     )
+
+
+def test_the_capture_status_lists_the_candidates_and_the_last_error(fake_pyaudio: Any) -> None:
+    """What `handctl status` shows under `audio` (the daemon's status takes `PyAudioSource.status`): the
+    device wanted, the one open (None: deaf), the capture devices PortAudio listed and why the open failed."""
+    fake_pyaudio([])
+    source = PyAudioSource(CaptureSettings(device="Blue Yeti", retry_initial_s=0.01, retry_max_s=0.01))
+
+    async def two_attempts() -> None:
+        async def close_after_a_retry() -> None:
+            while source.retries < 2:
+                await asyncio.sleep(0.01)
+            source.close()
+
+        async with asyncio.TaskGroup() as group:
+            group.create_task(close_after_a_retry(), name="closer")
+            group.create_task(_drain(source), name="drain")
+
+    asyncio.run(two_attempts())
+    status = source.status()
+    assert status["wanted"] == "Blue Yeti" and status["device"] is None and status["retries"] >= 2
+    assert status["candidates"] == [
+        "0: 'HDA Intel PCH: ALC3246 Analog (hw:0,0)'",
+        "2: 'USB PnP Sound Device: Audio (hw:1,0)'",
+    ]
+    assert "no input device has that name" in str(status["last_error"])
+
+
+async def _drain(source: PyAudioSource) -> None:
+    async for _ in source.frames():
+        pass
