@@ -36,6 +36,7 @@ from handd.hand.controller import Controller
 from handd.hand.facade import Hand
 from handd.hand.gestures import GestureMachine
 from handd.hand.ltc2605 import FakeLTC2605, I2CBus, SMBusI2C
+from handd.listen import capture
 from handd.listen.capture import AudioSource, PyAudioSource, StallingSource, WavSource
 from handd.listen.classifier import Classifier, Prediction
 from handd.listen.decision import Accepted, Decider, DecisionSettings
@@ -126,6 +127,7 @@ class Pipeline:
                 exit_code = EXIT_CONFIG
                 return exit_code
             speaker = await asyncio.to_thread(_load_speaker, config, emit)
+            await asyncio.to_thread(capture.warm_up)  # before the stall clock, which starts with the pipeline
             wearer = Wearer(config.decision, config.enroll, model, emit, speaker)
             await asyncio.to_thread(wearer.load)
             hand = Hand(

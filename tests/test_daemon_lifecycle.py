@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import os
 import subprocess
+import time
 from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 
@@ -204,3 +205,36 @@ def test_an_unhandled_error_is_one_line_and_the_stopped_record_has_exit_code_1(f
     assert crash["error"] == "RuntimeError" and crash["traceback"]
     assert seen[-1]["event"] == "stopped" and seen[-1]["exit_code"] == 1
     assert bus.outputs == [0] * 8
+
+
+class _ShortSource:
+    """A second of silence in ten chunks, then the end of the recording."""
+
+    dropped = 0
+
+    async def frames(self) -> AsyncIterator[np.ndarray]:
+        for _ in range(10):
+            yield np.zeros(1600, dtype=np.int16)
+            await asyncio.sleep(0.1)
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_slow_capture_warm_up_is_not_an_audio_stall(folder: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The resampler's first import takes 21 s in the emulated arm64 root (2 s here): the daemon takes it
+    before the stall clock starts, so a slow board does not fault at every start-up."""
+    monkeypatch.setattr("handd.listen.capture.warm_up", lambda: time.sleep(3.0))  # longer than stall_s, 2 s
+    config = load_config(live_config(folder))
+    assert config.audio.stall_s < 3.0
+    seen: list[dict[str, object]] = []
+    emit = Emitter(log=False)
+    emit.add_listener(seen.append)
+    clock = AudioClock()
+    bus = FakeLTC2605(clock=clock.now, emit=emit)
+    pipeline = Pipeline(config, _ShortSource(), bus, emit, Notifier.disabled(), None, clock=clock)
+    started = time.monotonic()
+    assert asyncio.run(pipeline.run()) == 0
+    assert time.monotonic() - started >= 3.0  # the warm-up ran
+    events = [r["event"] for r in seen]
+    assert "audio_stall" not in events and "fault" not in events, events

@@ -113,6 +113,13 @@ class CaptureSettings:
 # Streaming resampler
 
 
+def warm_up() -> None:
+    """Import what a resampling microphone's first open needs (scipy.signal, for the filter: 2 s here, 21 s
+    in the emulated arm64 root), so the daemon pays for it at start-up, before its audio-stall clock runs,
+    not inside the first open, where a slow board would report a stall that is not one."""
+    import scipy.signal  # noqa: F401
+
+
 class StreamResampler:
     """Polyphase rational resampling, block by block, equal to `scipy.signal.resample_poly` on the whole.
 
