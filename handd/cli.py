@@ -221,6 +221,21 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="whisper only: how the encoder's weights are stored (default float32)",
     )
+    train.add_argument(
+        "--placed-copies",
+        type=int,
+        default=None,
+        metavar="N",
+        help="whisper only: N more augmented windows per training clip, placed as the trigger places a word "
+        "(its end just before the window's end) instead of centred",
+    )
+    train.add_argument(
+        "--placed-half-words",
+        type=int,
+        default=None,
+        metavar="N",
+        help="whisper only: N more half-word (unknown) windows placed the same way",
+    )
     train.set_defaults(func=_train)
     return parser
 

@@ -150,3 +150,83 @@ def test_augmenter_with_everything_off_only_fits_the_window() -> None:
     word = _tone(300, 0.5)
     out = Augmenter(off, [])(word, np.random.default_rng(0))
     assert np.allclose(out[4000:12000], word)
+
+
+# ------------------------------------------------------------- windows placed as the trigger places them
+
+
+def _room_off(**changes: object) -> augment.RoomAugmentSettings:
+    off = dict(
+        speed_probability=0.0,
+        pitch_probability=0.0,
+        room_probability=0.0,
+        band_limit_probability=0.0,
+        noise_probability=0.0,
+        gain_min_db=0.0,
+        gain_max_db=0.0,
+        shift_max_s=0.0,
+    )
+    return augment.RoomAugmentSettings(**{**off, **changes})  # type: ignore[arg-type]
+
+
+def _clip_with_word(word_s: float = 0.4, before_s: float = 0.3, after_s: float = 0.3) -> np.ndarray:
+    """A 1 s-ish clip: quiet, a tone burst (the word), quiet."""
+    quiet = np.random.default_rng(3).standard_normal
+    return np.concatenate([quiet(int(before_s * RATE)), _tone(300, word_s), quiet(int(after_s * RATE))])
+
+
+def _word_bounds_s(window: np.ndarray) -> tuple[float, float]:
+    from handd.learn.stream_eval import speech_bounds
+
+    start, end = speech_bounds(window)
+    return start / RATE, end / RATE
+
+
+@pytest.mark.parametrize("lag_s", [0.1, 0.0, 0.18])
+def test_placed_window_ends_the_given_lag_after_the_word(lag_s: float) -> None:
+    clip = _clip_with_word()
+    chain = augment.RoomAugmenter(_room_off(trigger_end_lag_s=(lag_s,)), [], [], [])
+    window = chain(clip, np.random.default_rng(0), placed=True)
+    assert window.size == 24000
+    start, end = _word_bounds_s(window)
+    assert abs((1.5 - end) - lag_s) <= 0.011  # speech_bounds counts 10 ms frames
+    assert abs((end - start) - 0.4) <= 0.011  # the whole word is in
+    # The centred window of the same clip has the word in its middle: the setting is what moved it.
+    centred = chain(clip, np.random.default_rng(0))
+    start, end = _word_bounds_s(centred)
+    assert abs(0.5 * (start + end) - 0.75) <= 0.02
+
+
+def test_placed_window_with_a_negative_lag_cuts_the_word_end() -> None:
+    chain = augment.RoomAugmenter(_room_off(trigger_end_lag_s=(-0.15,)), [], [], [])
+    window = chain(_clip_with_word(), np.random.default_rng(0), placed=True)
+    start, end = _word_bounds_s(window)
+    assert end == 1.5 and abs((end - start) - 0.25) <= 0.011
+
+
+def test_placed_lags_follow_the_quantiles() -> None:
+    rng = np.random.default_rng(5)
+    quantiles = augment.TRIGGER_END_LAG_S
+    lags = np.array([augment.draw_end_lag(quantiles, rng) for _ in range(20000)])
+    assert quantiles[0] <= lags.min() and lags.max() <= quantiles[-1]
+    assert abs(np.median(lags) - quantiles[10]) < 0.005
+    assert abs(np.mean(lags < 0) - np.interp(0.0, quantiles, np.linspace(0, 1, len(quantiles)))) < 0.01
+    chain = augment.RoomAugmenter(_room_off(), [], [], [])
+    ends = [
+        1.5 - _word_bounds_s(chain(_clip_with_word(), np.random.default_rng(i), placed=True))[1]
+        for i in range(200)
+    ]
+    assert abs(np.median(ends) - quantiles[10]) < 0.02
+
+
+def test_placed_half_word_puts_the_piece_where_the_trigger_would() -> None:
+    clip = _clip_with_word(word_s=0.6)
+    chain = augment.RoomAugmenter(_room_off(trigger_end_lag_s=(0.1,)), [], [], [])
+    for seed in range(12):
+        window = chain.half_word(clip, np.random.default_rng(seed), placed=True)
+        start, end = _word_bounds_s(window)
+        assert abs((1.5 - end) - 0.1) <= 0.011  # the piece ends 0.1 s before the window does
+        assert end - start < 0.6 * 0.6  # at most 45 % of the word's energy: under 60 % of its length
+    edge = chain.half_word(clip, np.random.default_rng(0))
+    start, end = _word_bounds_s(edge)
+    assert end == 1.5 or start == 0.0  # unplaced: at the window's edge

@@ -71,8 +71,9 @@ def test_whisper_training_end_to_end(toy: Path, tmp_path: Path) -> None:
     encoder.write_ct2(weights, encoder.random_weights(width=16, heads=2, layers=1))
     out = tmp_path / "whisper.tflite"
     settings = train_whisper.WhisperTrainSettings(
-        epochs=2, copies=1, noise_windows=4, half_word_windows=4, synth=False, processes=1, heads=2, mixup=0.4
-    )
+        epochs=2, copies=1, noise_windows=4, half_word_windows=4, synth=False, processes=1, heads=2,
+        mixup=0.4, placed_copies=1, placed_half_word_windows=3,
+    )  # fmt: skip
     augment = RoomAugmentSettings(rooms=2)
     sidecar = train_whisper.run(
         toy, out, settings, tmp_path / "cache", augment_settings=augment, weights_path=weights
@@ -81,6 +82,10 @@ def test_whisper_training_end_to_end(toy: Path, tmp_path: Path) -> None:
     assert sidecar["embedding"]["size"] == 32
     assert {"val", "test", "val noisy", "test noisy"} <= set(sidecar["metrics"])
     assert sidecar["training"]["heads"] == 2 and sidecar["training"]["calibrate_on"] == "clean+noisy"
+    train_clips = sidecar["training_data"]["split"]["train"]["clips"]
+    assert sidecar["training_data"]["training_windows"] == 2 * train_clips + 4 + 4 + 3
+    assert sidecar["training"]["placed_copies"] == 1
+    assert sidecar["training"]["augment"]["trigger_end_lag_s"] == augment.trigger_end_lag_s
     people = sidecar["metrics"]["test"]["speaker_balanced"]["@0.7"]["overall"]
     assert 0.0 <= people["balanced_accuracy"] <= 1.0 and "unknown_accepted" in people
     model = Classifier.load(out)
@@ -98,6 +103,25 @@ def test_whisper_training_end_to_end(toy: Path, tmp_path: Path) -> None:
     train_whisper.run(toy, out, settings, tmp_path / "cache", augment_settings=augment, weights_path=weights)
     assert sorted(p.name for p in (tmp_path / "cache" / "whisper").iterdir()) == cached
     assert json.loads(out.with_suffix(".json").read_text())["provenance"]["sha256"]
+
+
+def test_the_placement_decides_the_cache_key_of_placed_windows_only(tmp_path: Path) -> None:
+    from handd.learn.data import Clip
+
+    wav = tmp_path / "one.wav"
+    wavfile.write(wav, _word(1, 0, 0))
+    clips = [Clip(wav, "one", "one", "toy", "s0", "train")]
+    context = train_whisper._Context(tmp_path / "encoder.tflite", None, 0, 1)  # type: ignore[arg-type]
+    measured, other = RoomAugmentSettings(), RoomAugmentSettings(trigger_end_lag_s=(0.3,))
+
+    def key(mode: train_whisper.Mode, cfg: RoomAugmentSettings) -> str:
+        return train_whisper._cache_key(clips, mode, 1, context, cfg)
+
+    for mode in ("augmented", "half_word", "noise_only"):
+        assert key(mode, measured) == key(mode, other)  # the centred windows' features stay cached
+    for mode in train_whisper.PLACED_MODES:
+        assert key(mode, measured) != key(mode, other)
+    assert key("placed", measured) != key("augmented", measured)
 
 
 def _blobs(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

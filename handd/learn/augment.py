@@ -273,6 +273,38 @@ def babble(speech: list[Samples], n_talkers: int, length: int, rng: np.random.Ge
     return out
 
 
+TRIGGER_END_LAG_S: tuple[float, ...] = (
+    -0.473, -0.162, -0.065, -0.025, 0.019, 0.049, 0.061, 0.066, 0.073, 0.087, 0.102,
+    0.113, 0.125, 0.134, 0.142, 0.146, 0.155, 0.162, 0.172, 0.186, 0.216,
+)  # fmt: skip
+"""Where the shipped trigger (silero, hangover 6 frames, `etc/handd.yaml`) ends its 1.5 s window after the
+word: window end minus the word's speech end (`stream_eval.speech_bounds`), s, at the quantiles 1, 5, 10, ...,
+95, 99 % (21 values, the ends at 1 and 99 % rather than the extremes), measured on the 30-minute validation
+streams of `handd eval stream --split val --seed 1`, both beds, 983 utterances with a window (docs/MODEL.md,
+"Training on windows placed as the trigger places them"). Below zero the window ends before the word does
+(17-20 % of the windows): the detector declared the end before the envelope's last frame within 30 dB."""
+
+
+def draw_end_lag(quantiles: tuple[float, ...], rng: np.random.Generator) -> float:
+    """A lag drawn from the distribution whose equally spaced quantiles (0-100 %) are ``quantiles``:
+    uniform between neighbouring quantiles."""
+    if not quantiles:
+        raise ValueError("no end-lag quantiles to draw from")
+    if len(quantiles) == 1:
+        return float(quantiles[0])
+    return float(np.interp(rng.random(), np.linspace(0.0, 1.0, len(quantiles)), quantiles))
+
+
+def window_ending_at(x: Samples, end: int, length: int) -> Samples:
+    """The ``length`` samples of ``x`` that end at sample ``end`` (exclusive), zero outside ``x``."""
+    out = np.zeros(length)
+    begin = end - length
+    lo, hi = max(0, begin), min(x.size, end)
+    if hi > lo:
+        out[lo - begin : hi - begin] = x[lo:hi]
+    return out
+
+
 @dataclass(frozen=True)
 class RoomAugmentSettings:
     """The encoder model's augmentation: speakers (speed, pitch), rooms (simulated impulse responses),
@@ -295,6 +327,10 @@ class RoomAugmentSettings:
     snr_max_db: float = setting(30.0, "highest speech-to-background ratio, dB")
     gain_min_db: float = setting(-18.0, "quietest gain, dB")
     gain_max_db: float = setting(6.0, "loudest gain, dB")
+    trigger_end_lag_s: tuple[float, ...] = setting(
+        TRIGGER_END_LAG_S,
+        "placed windows: quantiles (equally spaced, 0-100 %) of the window's end minus the word's end, s",
+    )
 
 
 class RoomAugmenter:
@@ -324,8 +360,10 @@ class RoomAugmenter:
         start = int(rng.integers(0, recording.size - length + 1))
         return recording[start : start + length]
 
-    def __call__(self, x: Samples, rng: np.random.Generator) -> Samples:
-        """One augmented window from a whole clip (its loudest window, moved by up to ``shift_max_s``)."""
+    def __call__(self, x: Samples, rng: np.random.Generator, placed: bool = False) -> Samples:
+        """One augmented window from a whole clip: its loudest window, moved by up to ``shift_max_s``; or,
+        ``placed``, the window the trigger would cut: ending `draw_end_lag` after the word's speech end
+        (`stream_eval.speech_bounds` of the clip before the room, so the room's tail does not move it)."""
         from scipy.signal import fftconvolve
 
         s = self.settings
@@ -333,15 +371,20 @@ class RoomAugmenter:
             x = speed(x, 1.0 + float(rng.uniform(-s.speed_max_change, s.speed_max_change)))
         if rng.random() < s.pitch_probability:
             x = pitch_shift(x, float(rng.uniform(-s.pitch_max_semitones, s.pitch_max_semitones)))
+        speech_end = _speech_end(x) if placed else 0
         if self.impulses and rng.random() < s.room_probability:
             wet = fftconvolve(x, self.impulses[int(rng.integers(len(self.impulses)))])[: x.size]
             x = wet * np.sqrt(_active_power(x) / max(1e-9, _active_power(wet)))
         if rng.random() < s.band_limit_probability:
             x = band_limit(x)
-        x = one_second(x, s.window_samples)
-        max_shift = int(s.shift_max_s * SAMPLE_RATE)
-        if max_shift:
-            x = time_shift(x, int(rng.integers(-max_shift, max_shift + 1)))
+        if placed:
+            lag = round(draw_end_lag(s.trigger_end_lag_s, rng) * SAMPLE_RATE)
+            x = window_ending_at(x, speech_end + lag, s.window_samples)
+        else:
+            x = one_second(x, s.window_samples)
+            max_shift = int(s.shift_max_s * SAMPLE_RATE)
+            if max_shift:
+                x = time_shift(x, int(rng.integers(-max_shift, max_shift + 1)))
         if (self.noise or self.talkers) and rng.random() < s.noise_probability:
             x = add_noise(
                 x, self.background(x.size, rng), float(rng.uniform(s.snr_min_db, s.snr_max_db)), rng
@@ -355,16 +398,31 @@ class RoomAugmenter:
         level = np.sqrt(max(1e-9, _active_power(x)))
         return gain(x / level * 10 ** (float(rng.uniform(-60, -20)) / 20) * 32768.0, 0.0)
 
-    def half_word(self, x: Samples, rng: np.random.Generator) -> Samples:
+    def half_word(self, x: Samples, rng: np.random.Generator, placed: bool = False) -> Samples:
         """A window that holds only the start or the end of the word (a hard negative: ``unknown``): the
-        trigger's window cut at the word's edge. The cut keeps 20-45 % of the word's energy."""
+        trigger's window cut at the word's edge. The cut keeps 20-45 % of the word's energy. The piece sits
+        at the window's edge (the start at its end, the end at its start); ``placed``, both pieces sit as
+        the trigger places a sound it heard alone: the piece's end (the cut, or the word's speech end)
+        `draw_end_lag` before the window's end, the rest of the window without the word."""
         length = self.settings.window_samples
         energy = np.cumsum(x * x)
         total = float(energy[-1]) if energy.size else 0.0
         if total <= 0:
             return self.noise_only(rng)
         keep = float(rng.uniform(0.2, 0.45))
-        if rng.random() < 0.5:  # the word's start, at the window's end
+        start_piece = rng.random() < 0.5
+        if placed:
+            speech_end = _speech_end(x)
+            lag = round(draw_end_lag(self.settings.trigger_end_lag_s, rng) * SAMPLE_RATE)
+            lag = max(0, lag)  # a later end would cut the piece again
+            if start_piece:
+                cut = int(np.searchsorted(energy, keep * total))
+                piece, end = x[:cut], cut
+            else:
+                cut = int(np.searchsorted(energy, (1 - keep) * total))
+                piece, end = np.concatenate([np.zeros(cut), x[cut:]]), min(x.size, max(cut, speech_end))
+            window = window_ending_at(piece, end + lag, length)
+        elif start_piece:  # the word's start, at the window's end
             cut = int(np.searchsorted(energy, keep * total))
             piece = x[:cut]
             window = np.zeros(length)
@@ -380,3 +438,10 @@ class RoomAugmenter:
                 window, self.background(length, rng), float(rng.uniform(s.snr_min_db, s.snr_max_db)), rng
             )
         return gain(window, float(rng.uniform(self.settings.gain_min_db, self.settings.gain_max_db)))
+
+
+def _speech_end(x: Samples) -> int:
+    """The clip's speech end as `handd eval stream` measures it (the truth the placement was measured on)."""
+    from handd.learn.stream_eval import speech_bounds
+
+    return speech_bounds(x)[1]

@@ -77,6 +77,15 @@ class WhisperTrainSettings:
     )
     mixup: float = setting(0.0, "Beta(mixup, mixup) mixing of training pairs (0: none)", min=0)
     unknown_weight: float = setting(1.0, "extra weight of the unknown (negative) training windows", min=0)
+    placed_copies: int = setting(
+        0,
+        "augmented windows per training clip placed as the trigger places a word (its end at the window's"
+        " end minus a lag drawn from the augmentation's trigger_end_lag_s), besides the centred `copies`",
+        min=0,
+    )
+    placed_half_word_windows: int = setting(
+        0, "half-word training windows (unknown) placed the same way, besides the edge-placed ones", min=0
+    )
 
 
 @dataclass
@@ -92,7 +101,9 @@ class EncodedSet:
     """(n, n_mels, frames) log-mel inputs (validation and test only: to score the exported model)."""
 
 
-Mode = Literal["augmented", "clean", "noisy", "noise_only", "half_word"]
+Mode = Literal["augmented", "clean", "noisy", "noise_only", "half_word", "placed", "placed_half_word"]
+PLACED_MODES: tuple[Mode, ...] = ("placed", "placed_half_word")
+"""Windows placed as the trigger places them (`RoomAugmenter`'s ``placed``)."""
 
 
 def main(args: Any) -> int:
@@ -101,6 +112,8 @@ def main(args: Any) -> int:
         synth=args.synth == "on",
         max_minutes=args.max_minutes,
         quantization=getattr(args, "quantization", None) or "float32",
+        placed_copies=getattr(args, "placed_copies", None) or 0,
+        placed_half_word_windows=getattr(args, "placed_half_words", None) or 0,
         **({"epochs": args.epochs} if args.epochs else {}),
     )
     try:
@@ -169,6 +182,11 @@ def run(
             )
     print(f"encoder features: {len(train_clips)} real training clips x {settings.copies}", flush=True)
     sets["train"] = encoded_set(train_clips, "augmented", settings.copies, cache, context, augment_cfg)
+    if settings.placed_copies:
+        print(f"encoder features: {len(train_clips)} real training clips x {settings.placed_copies}, placed")
+        sets["train placed"] = encoded_set(
+            train_clips, "placed", settings.placed_copies, cache, context, augment_cfg
+        )
     sets["noise_only"] = encoded_set(
         [noise_anchor] * settings.noise_windows, "noise_only", 1, cache, context, augment_cfg
     )
@@ -190,12 +208,25 @@ def run(
     if synthetic:
         print(f"encoder features: {len(synthetic)} synthetic training clips x {settings.copies}", flush=True)
         sets["synthetic"] = encoded_set(synthetic, "augmented", settings.copies, cache, context, augment_cfg)
+        if settings.placed_copies:
+            sets["synthetic placed"] = encoded_set(
+                synthetic, "placed", settings.placed_copies, cache, context, augment_cfg
+            )
     commands = [c for c in train_clips + synthetic if c.label != "unknown"]
     negatives_from = [commands[int(i)] for i in rng.integers(0, len(commands), settings.half_word_windows)]
     print(f"encoder features: {len(negatives_from)} half-word windows", flush=True)
     sets["half_word"] = encoded_set(negatives_from, "half_word", 1, cache, context, augment_cfg)
+    if settings.placed_half_word_windows:
+        placed_from = [
+            commands[int(i)] for i in rng.integers(0, len(commands), settings.placed_half_word_windows)
+        ]
+        print(f"encoder features: {len(placed_from)} half-word windows, placed", flush=True)
+        sets["placed_half_word"] = encoded_set(
+            placed_from, "placed_half_word", 1, cache, context, augment_cfg
+        )
     print(f"encoder features ready in {(time.monotonic() - started) / 60:.1f} min", flush=True)
-    train_set = _concat([sets[k] for k in ("train", "synthetic", "noise_only", "half_word") if k in sets])
+    training = ("train", "train placed", "synthetic", "synthetic placed", "noise_only", "half_word")
+    train_set = _concat([sets[k] for k in (*training, "placed_half_word") if k in sets])
 
     if settings.calibrate_on not in ("clean", "clean+noisy"):
         raise TrainingError(f"calibrate_on {settings.calibrate_on!r} is not clean or clean+noisy")
@@ -384,12 +415,12 @@ def _encode_job(job: tuple[int, Path, Mode, int]) -> tuple[npt.NDArray[np.float1
     window_samples = context.augmenter.settings.window_samples
     outs, mels = [], []
     for _ in range(copies):
-        if mode == "augmented":
-            window = context.augmenter(samples, rng)
+        if mode in ("augmented", "placed"):
+            window = context.augmenter(samples, rng, placed=mode == "placed")
         elif mode == "noise_only":
             window = context.augmenter.noise_only(rng)
-        elif mode == "half_word":
-            window = context.augmenter.half_word(samples, rng)
+        elif mode in ("half_word", "placed_half_word"):
+            window = context.augmenter.half_word(samples, rng, placed=mode == "placed_half_word")
         elif mode == "noisy":
             window = noisy_window(
                 wavfile.one_second(samples, window_samples), context.augmenter.noise, context.seed, index
@@ -406,7 +437,10 @@ def _encode_job(job: tuple[int, Path, Mode, int]) -> tuple[npt.NDArray[np.float1
     return np.stack(outs), np.stack(mels)
 
 
-_MODE_SEED: dict[str, int] = {"augmented": 0, "clean": 1, "noisy": 2, "noise_only": 3, "half_word": 4}
+_MODE_SEED: dict[str, int] = {
+    "augmented": 0, "clean": 1, "noisy": 2, "noise_only": 3, "half_word": 4,
+    "placed": 5, "placed_half_word": 6,
+}  # fmt: skip
 
 
 def _cache_key(
@@ -414,8 +448,10 @@ def _cache_key(
 ) -> str:
     digest = hashlib.sha1()
     decided_by: dict[str, Any] = {"mode": mode, "copies": copies, "seed": context.seed}
-    if mode in ("augmented", "noise_only", "half_word"):
+    if mode in ("augmented", "noise_only", "half_word", *PLACED_MODES):
         decided_by["augment"] = asdict(augment_cfg)
+        if mode not in PLACED_MODES:  # the placement decides only placed windows: the others keep their key
+            del decided_by["augment"]["trigger_end_lag_s"]
     if mode == "noisy":
         decided_by["noisy_snr_db"] = list(NOISY_SNR_DB)
     digest.update(
