@@ -10,6 +10,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -197,3 +198,28 @@ def test_usage_and_refusal_without_root_or_destdir(tmp_path: Path) -> None:
         env={**os.environ, "DESTDIR": ""},
     )
     assert refused.returncode == 1 and "run as root" in refused.stderr
+
+
+def _make_dry_run(tmp_path: Path, target: str) -> str:
+    """What `make TARGET` would run on a fresh clone (no .venv yet), without running it."""
+    for name in ("Makefile", "pyproject.toml", "scripts/setup.sh", "scripts/demo.sh"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(REPO / name, tmp_path / name)
+    done = subprocess.run(["make", "-n", target], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+def test_the_demo_sets_up_the_runtime_only_and_the_tests_the_extras(tmp_path: Path) -> None:
+    """Issue 16 items 2 and 9: `make demo` installs no training extra (1.7 GB it does not use); `make test`
+    gets train and dev, and dev brings `wheel` (test_install builds a wheel without build isolation)."""
+    if shutil.which("make") is None:
+        pytest.skip("make is not installed")
+    demo = _make_dry_run(tmp_path / "demo", "demo")
+    assert "HANDD_EXTRAS= bash scripts/setup.sh" in demo and "train" not in demo, demo
+    test = _make_dry_run(tmp_path / "test", "test")
+    assert "HANDD_EXTRAS=train,dev bash scripts/setup.sh" in test, test
+    extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    assert any(d.startswith("wheel") for d in extras["dev"])
+    runtime = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert not [d for d in runtime if d.split(">")[0].split("=")[0].strip() in ("tensorflow", "ctranslate2")]
