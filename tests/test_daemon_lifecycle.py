@@ -238,3 +238,32 @@ def test_a_slow_capture_warm_up_is_not_an_audio_stall(folder: Path, monkeypatch:
     assert time.monotonic() - started >= 3.0  # the warm-up ran
     events = [r["event"] for r in seen]
     assert "audio_stall" not in events and "fault" not in events, events
+
+
+class _NeverOpensSource(_ShortSource):
+    """A microphone whose open hangs for 3 s (a USB device that does not answer), then delivers."""
+
+    async def frames(self) -> AsyncIterator[np.ndarray]:
+        await asyncio.sleep(3.0)
+        async for chunk in super().frames():
+            yield chunk
+
+
+def test_a_microphone_that_does_not_open_is_an_audio_fault_until_it_delivers(folder: Path) -> None:
+    """Issue 16 item 7: no audio at all is reported as a fault on the wall clock, not a silent wait."""
+    config = load_config(live_config(folder))
+    seen: list[dict[str, object]] = []
+    emit = Emitter(log=False)
+    emit.add_listener(seen.append)
+    clock = AudioClock()
+    bus = FakeLTC2605(clock=clock.now, emit=emit)
+    pipeline = Pipeline(config, _NeverOpensSource(), bus, emit, Notifier.disabled(), None, clock=clock)
+    assert asyncio.run(pipeline.run()) == 0
+    events = [r["event"] for r in seen]
+    assert "audio_stall" in events and "fault" in events, events
+    fault = next(r for r in seen if r["event"] == "fault")
+    assert str(fault["why"]).startswith("audio stall: no audio for"), fault
+    resumed = next(r for r in seen if r["event"] == "audio_resumed")
+    assert resumed["fault_cleared"] is True and resumed["state"] == "disarmed"
+    assert events.index("audio_stall") < events.index("audio_resumed")
+    assert bus.outputs == [0] * 8
