@@ -19,7 +19,7 @@ What an enrollment holds (all from the model's own embedding of each 1 s window,
 - a voice profile (the mean of the wearer's speaker embeddings) and its match threshold, for owner-only.
 
 A word without takes keeps the general model's score. `fit` takes seconds at most (a few hundred
-similarities per candidate onset, a few Newton steps per verifier: 2-6 s for 8 words on one x86 thread),
+similarities per candidate onset, a few Newton steps per verifier: 5-6 s for 8 words on one x86 thread),
 `adapt` a few dot products per window.
 """
 
