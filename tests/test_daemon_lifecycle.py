@@ -207,6 +207,19 @@ def test_an_unhandled_error_is_one_line_and_the_stopped_record_has_exit_code_1(f
     assert bus.outputs == [0] * 8
 
 
+def _run_live(folder: Path, source: object) -> tuple[int, list[dict[str, object]], FakeLTC2605]:
+    """The pipeline in live operation (guards on the wall clock) on ``source``: exit code, records, board."""
+    config = load_config(live_config(folder))
+    assert config.audio.stall_s == 2.0
+    seen: list[dict[str, object]] = []
+    emit = Emitter(log=False)
+    emit.add_listener(seen.append)
+    clock = AudioClock()
+    bus = FakeLTC2605(clock=clock.now, emit=emit)
+    pipeline = Pipeline(config, source, bus, emit, Notifier.disabled(), None, clock=clock)  # type: ignore[arg-type]
+    return asyncio.run(pipeline.run()), seen, bus
+
+
 class _ShortSource:
     """A second of silence in ten chunks, then the end of the recording."""
 
@@ -225,17 +238,10 @@ def test_a_slow_capture_warm_up_is_not_an_audio_stall(folder: Path, monkeypatch:
     """The resampler's first import takes 21 s in the emulated arm64 root (2 s here): the daemon takes it
     before the stall clock starts, so a slow board does not fault at every start-up."""
     monkeypatch.setattr("handd.listen.capture.warm_up", lambda: time.sleep(3.0))  # longer than stall_s, 2 s
-    config = load_config(live_config(folder))
-    assert config.audio.stall_s < 3.0
-    seen: list[dict[str, object]] = []
-    emit = Emitter(log=False)
-    emit.add_listener(seen.append)
-    clock = AudioClock()
-    bus = FakeLTC2605(clock=clock.now, emit=emit)
-    pipeline = Pipeline(config, _ShortSource(), bus, emit, Notifier.disabled(), None, clock=clock)
     started = time.monotonic()
-    assert asyncio.run(pipeline.run()) == 0
-    assert time.monotonic() - started >= 3.0  # the warm-up ran
+    exit_code, seen, _ = _run_live(folder, _ShortSource())
+    assert exit_code == 0
+    assert time.monotonic() - started >= 3.0  # the warm-up ran (stall_s is 2 s)
     events = [r["event"] for r in seen]
     assert "audio_stall" not in events and "fault" not in events, events
 
@@ -251,14 +257,8 @@ class _NeverOpensSource(_ShortSource):
 
 def test_a_microphone_that_does_not_open_is_an_audio_fault_until_it_delivers(folder: Path) -> None:
     """Issue 16 item 7: no audio at all is reported as a fault on the wall clock, not a silent wait."""
-    config = load_config(live_config(folder))
-    seen: list[dict[str, object]] = []
-    emit = Emitter(log=False)
-    emit.add_listener(seen.append)
-    clock = AudioClock()
-    bus = FakeLTC2605(clock=clock.now, emit=emit)
-    pipeline = Pipeline(config, _NeverOpensSource(), bus, emit, Notifier.disabled(), None, clock=clock)
-    assert asyncio.run(pipeline.run()) == 0
+    exit_code, seen, bus = _run_live(folder, _NeverOpensSource())
+    assert exit_code == 0
     events = [r["event"] for r in seen]
     assert "audio_stall" in events and "fault" in events, events
     fault = next(r for r in seen if r["event"] == "fault")
