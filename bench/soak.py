@@ -327,10 +327,16 @@ def replay_and_check(
     samples: list[tuple[float, float, float]] = []  # (wall s, audio s, RSS MB)
     stop = threading.Event()
 
+    # Every 2 s on a long soak; a short one (CI's 0.01 h replays in about a second on a quiet machine) is
+    # sampled often enough that its run after the warm-up has readings at all.
+    interval_s = min(2.0, max(0.05, audio_s / 2000))
+
     def sample_memory() -> None:
         process = psutil.Process(child.pid)
-        while not stop.wait(2.0):
+        while not stop.wait(interval_s):
             try:
+                if process.status() == psutil.STATUS_ZOMBIE:  # exited, not yet reaped: its RSS reads 0
+                    return
                 rss = process.memory_info().rss / 1e6
             except psutil.Error:
                 return
