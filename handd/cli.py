@@ -37,6 +37,17 @@ LEVER_NAMES = (
 the two alike)."""
 
 
+def _count(text: str) -> int:
+    """An argparse type: a whole number, 0 or more."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} is below 0")
+    return value
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
@@ -178,7 +189,7 @@ def _parser() -> argparse.ArgumentParser:
         help="val: where levers are chosen (each half of the validation speakers against the other)",
     )
     enroll_eval.add_argument(
-        "--free-clips", type=int, default=6, help="the wearer's other-word clips used as free speech"
+        "--free-clips", type=_count, default=6, help="the wearer's other-word clips used as free speech"
     )
     enroll_eval.add_argument("--cache", type=Path, default=Path("cache"))
     enroll_eval.add_argument(
@@ -223,7 +234,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     train.add_argument(
         "--placed-copies",
-        type=int,
+        type=_count,
         default=None,
         metavar="N",
         help="whisper only: N more augmented windows per training clip, placed as the trigger places a word "
@@ -231,7 +242,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     train.add_argument(
         "--placed-half-words",
-        type=int,
+        type=_count,
         default=None,
         metavar="N",
         help="whisper only: N more half-word (unknown) windows placed the same way",

@@ -68,11 +68,11 @@ def check_model(config: Config) -> Check:
 
 
 OPEN_TIMEOUT_S = 60.0
-"""How long the audio check waits for the capture device to open. Opening is PortAudio's start and device
-scan plus the capture stack's first import of scipy.signal (the resampler's filter): 2.1 s natively on
-x86-64, 21 s in the emulated arm64 root of `make test-aarch64` (scipy.signal's import alone is 21 s of it),
-130 s there at a tenth of a core. A device that fails to open fails the check at once; this bounds only an
-open that neither succeeds nor fails."""
+"""How long the audio check waits for the capture device to open: PortAudio's start and device scan. The
+capture stack's one-time import of scipy.signal (the resampler's filter: 2.1 s natively on x86-64, 21 s in
+the emulated arm64 root of `make test-aarch64`, 130 s there at a tenth of a core) is taken before, with
+`capture.warm_up`, as the daemon does. A device that fails to open fails the check at once; this bounds only
+an open that neither succeeds nor fails."""
 
 READ_TIMEOUT_S = 10.0
 """How long the audio check waits, once the device is open, for its second of audio: a live device delivers
@@ -92,7 +92,9 @@ class _AudioRead:
 async def _read_audio(
     config: Config, seconds: float, open_timeout_s: float, read_timeout_s: float
 ) -> _AudioRead:
-    from handd.listen.capture import PyAudioSource, WavSource
+    from handd.listen.capture import PyAudioSource, WavSource, warm_up
+
+    await asyncio.to_thread(warm_up)  # as the daemon does before its stall clock: not the device's open
 
     records: list[dict[str, object]] = []
     settled = asyncio.Event()  # the device opened, or an attempt to open it failed

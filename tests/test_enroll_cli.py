@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 from daemon_helpers import HANDD, MODEL, env, records, replay, write_config
 
+from handd import cli
 from handd.listen import enroll_store
 from handd.listen.wearer import label_of_file, speech_windows
 
@@ -129,3 +130,23 @@ def test_the_daemon_uses_a_good_enrollment_and_runs_without_a_bad_one(
     assert len(refused) == 1 and "checksum" in refused[0]["message"] and refused[0]["file"] == str(bad)
     assert any(r.get("event") == "utterance" and "adapted_label" not in r for r in recs)
     assert MODEL.is_file()
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["eval", "enroll", "data", "--free-clips", "-1"], "argument --free-clips: -1 is below 0"),
+        (
+            ["train", "data", "--placed-copies", "two"],
+            "argument --placed-copies: 'two' is not a whole number",
+        ),
+        (["train", "data", "--placed-half-words", "-5"], "argument --placed-half-words: -5 is below 0"),
+    ],
+)
+def test_counts_on_the_command_line_are_checked(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exited:
+        cli.main(argv)
+    assert exited.value.code == 2
+    assert message in capsys.readouterr().err

@@ -225,8 +225,16 @@ def run(
             placed_from, "placed_half_word", 1, cache, context, augment_cfg
         )
     print(f"encoder features ready in {(time.monotonic() - started) / 60:.1f} min", flush=True)
-    training = ("train", "train placed", "synthetic", "synthetic placed", "noise_only", "half_word")
-    train_set = _concat([sets[k] for k in (*training, "placed_half_word") if k in sets])
+    training = (
+        "train",
+        "train placed",
+        "synthetic",
+        "synthetic placed",
+        "noise_only",
+        "half_word",
+        "placed_half_word",
+    )
+    train_set = _concat([sets[k] for k in training if k in sets])
 
     if settings.calibrate_on not in ("clean", "clean+noisy"):
         raise TrainingError(f"calibrate_on {settings.calibrate_on!r} is not clean or clean+noisy")
