@@ -247,6 +247,13 @@ def _parser() -> argparse.ArgumentParser:
         metavar="N",
         help="whisper only: N more half-word (unknown) windows placed the same way",
     )
+    train.add_argument(
+        "--pooling",
+        choices=("mean+max", "attention"),
+        default=None,
+        help="whisper only: how each head pools the encoder's 75 steps (default mean+max; attention: a "
+        "learned softmax weighting of the steps, its weighted mean beside the max)",
+    )
     train.set_defaults(func=_train)
     return parser
 

@@ -21,7 +21,7 @@ pytest.importorskip("pyroomacoustics")
 from handd.learn import encoder, train_whisper
 from handd.learn.augment import RoomAugmentSettings
 from handd.listen import features, wavfile
-from handd.listen.classifier import LABELS, Classifier
+from handd.listen.classifier import LABELS, Classifier, make_interpreter
 
 RATE = 16000
 
@@ -176,7 +176,117 @@ def test_ensemble_graph_averages_the_heads_logits_with_the_bias() -> None:
     np.testing.assert_allclose(shipped.predict(encoded, verbose=0), expected, atol=1e-5)
 
 
-def test_fit_head_is_the_same_in_one_process_or_one_per_head() -> None:
+def _attention(width: int, units: int, seed: int, dtype: type = np.float32) -> train_whisper.AttentionPooling:
+    rng = np.random.default_rng(seed)
+    return train_whisper.AttentionPooling(
+        (rng.standard_normal((width, units)) * 0.5).astype(dtype),
+        rng.standard_normal(units).astype(dtype),
+        rng.standard_normal(units).astype(dtype),
+    )
+
+
+def test_attention_pooling_weights_and_gradients() -> None:
+    """The steps' weights sum to 1; equal weights (v 0) pool as mean+max; the gradients are the loss's."""
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((6, 5, 8))
+    pooling = _attention(8, 4, 0, np.float64)  # float64: for the finite differences
+    share = pooling.weights(x)
+    assert share.shape == (6, 5) and share.min() > 0
+    np.testing.assert_allclose(share.sum(axis=1), 1, atol=1e-12)
+    pooled, saved = pooling.forward(x)
+    assert pooled.shape == (6, 16)
+    np.testing.assert_allclose(pooled[:, 8:], x.max(axis=1))
+    flat = train_whisper.AttentionPooling(pooling.w, pooling.b, np.zeros(4))
+    np.testing.assert_allclose(flat(x), encoder.pooled(x), atol=1e-6)
+    upstream = rng.standard_normal(pooled.shape)
+    grads = pooling.backward(upstream, saved)
+    step = 1e-6
+    for name, grad in zip(("w", "b", "v"), grads, strict=True):
+        param = getattr(pooling, name)
+        numeric = np.zeros_like(param)
+        for index in np.ndindex(param.shape):
+            kept = param[index]
+            param[index] = kept + step
+            above = np.sum(pooling.forward(x)[0] * upstream)
+            param[index] = kept - step
+            below = np.sum(pooling.forward(x)[0] * upstream)
+            param[index] = kept
+            numeric[index] = (above - below) / (2 * step)
+        np.testing.assert_allclose(grad, numeric, atol=1e-6, err_msg=name)
+
+
+def test_attention_head_learns_where_the_word_is() -> None:
+    """A class told by one step among noise steps: attention finds it and beats mean+max."""
+    rng = np.random.default_rng(8)
+    centres = rng.standard_normal((len(LABELS), 6)).astype(np.float32) * 1.2
+
+    def sequences(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        draw = np.random.default_rng(seed)
+        y = draw.integers(0, len(LABELS), n)
+        x = draw.standard_normal((n, 10, 6)).astype(np.float32)
+        x[:, :, 5] = -2  # noise steps are marked: their last channel is low
+        where = draw.integers(0, 10, n)
+        x[np.arange(n), where] = centres[y] + 0.3 * draw.standard_normal((n, 6))
+        x[np.arange(n), where, 5] = 2
+        return x.astype(np.float16), y.astype(np.int64)
+
+    x, y = sequences(3000, 0)
+    test_x, test_y = sequences(600, 1)
+    weights = np.ones(len(y), np.float32)
+    accuracy = {}
+    for pooling in ("mean+max", "attention"):
+        settings = train_whisper.WhisperTrainSettings(
+            epochs=10, batch_size=64, hidden=32, learning_rate=3e-3, pooling=pooling, attention_hidden=8
+        )
+        train_x = train_whisper.pool_all(x) if pooling == "mean+max" else x
+        *_, (_, head, _) = train_whisper.train_dense_head(train_x, y, weights, settings, 0)
+        seen = train_whisper.pool_all(test_x) if pooling == "mean+max" else test_x
+        accuracy[pooling] = float(np.mean(np.argmax(head.logits(seen), 1) == test_y))
+    assert accuracy["attention"] > 0.9 and accuracy["attention"] > accuracy["mean+max"] + 0.05, accuracy
+
+
+def test_exported_attention_model_is_the_numpy_heads(tmp_path: Path) -> None:
+    """Encoder + attention heads in one TFLite graph (LiteRT): its scores are the numpy heads' averaged
+    logits with the unknown bias, its embedding the encoder's mean and max, as the enrollment needs."""
+    weights = encoder.EncoderWeights.from_ct2(encoder.random_weights(width=16, heads=2, layers=1))
+    frames = features.WHISPER.shape[1]
+    steps, width, units, hidden = weights.steps(frames), weights.width, 4, 6
+    rng = np.random.default_rng(6)
+    heads = [
+        train_whisper.DenseHead(
+            rng.standard_normal((2 * width, hidden)).astype(np.float32),
+            rng.standard_normal(hidden).astype(np.float32),
+            rng.standard_normal((hidden, len(LABELS))).astype(np.float32),
+            rng.standard_normal(len(LABELS)).astype(np.float32),
+            _attention(width, units, seed),
+        )
+        for seed in (1, 2)
+    ]
+    shipped = train_whisper.build_head(steps, width, hidden, 2, "attention", units)
+    bias = 0.75
+    train_whisper.set_head_weights(shipped, heads, bias)
+    model = tmp_path / "attention.tflite"
+    model.write_bytes(encoder.convert(weights, frames, "float32", head=shipped))
+    interpreter = make_interpreter(model)
+    outputs = {int(np.prod(d["shape"])): d["index"] for d in interpreter.get_output_details()}
+    mels = [rng.standard_normal((80, frames)).astype(np.float32) for _ in range(3)]
+    scores, embeddings = [], []
+    for mel in mels:
+        interpreter.set_tensor(interpreter.get_input_details()[0]["index"], mel[None])
+        interpreter.invoke()
+        scores.append(interpreter.get_tensor(outputs[len(LABELS)])[0])
+        embeddings.append(interpreter.get_tensor(outputs[2 * width])[0])
+    encoded = np.stack([encoder.numpy_encoder(weights, mel) for mel in mels])
+    logits = np.mean([head.logits(encoded) for head in heads], axis=0)
+    logits[:, LABELS.index("unknown")] += bias
+    expected = np.exp(logits - logits.max(1, keepdims=True))
+    expected /= expected.sum(1, keepdims=True)
+    np.testing.assert_allclose(np.stack(scores), expected, atol=1e-4)
+    np.testing.assert_allclose(np.stack(embeddings), encoder.pooled(encoded), atol=1e-4)
+
+
+@pytest.mark.parametrize("pooling", ["mean+max", "attention"])
+def test_fit_head_is_the_same_in_one_process_or_one_per_head(pooling: str) -> None:
     """The ensemble's heads are seeded by their index, not by the worker that trains them."""
     rng = np.random.default_rng(5)
     centres = rng.standard_normal((len(LABELS), 6)).astype(np.float32) * 2
@@ -192,7 +302,7 @@ def test_fit_head_is_the_same_in_one_process_or_one_per_head() -> None:
     outputs = []
     for processes in (1, 2):
         settings = train_whisper.WhisperTrainSettings(
-            epochs=3, batch_size=64, hidden=8, heads=2, processes=processes
+            epochs=3, batch_size=64, hidden=8, heads=2, processes=processes, pooling=pooling
         )
         head, history, bias = train_whisper.fit_head(train, val, settings, time.monotonic())
         assert len(history["loss"]) == 3 and head.get_layer("logits_1") is not None

@@ -11,7 +11,8 @@
    5-30 dB SNR (`augment.noisy_window`).
 3. The head (mean and max over time, dense, dropout, dense) trains on the cached features in minutes; the
    epoch and the unknown bias are chosen on the validation speakers, speaker-balanced (each speaker weighs
-   the same within a class), at the daemon's threshold.
+   the same within a class), at the daemon's threshold. ``pooling`` attention replaces the mean by a
+   learned softmax weighting of the steps (`AttentionPooling`), trained with the head on the steps.
 4. Encoder and head are converted into one TFLite graph with two outputs (scores and the pooled encoder
    features, the embedding); the sidecar carries the feature (Whisper's log-mel, 1.5 s), provenance (the
    wheel and the sha256 of its weights file), licence, metrics per split and per source.
@@ -86,6 +87,12 @@ class WhisperTrainSettings:
     placed_half_word_windows: int = setting(
         0, "half-word training windows (unknown) placed the same way, besides the edge-placed ones", min=0
     )
+    pooling: str = setting(
+        "mean+max",
+        "how a head pools the encoder's steps: mean+max, or attention (each head's own softmax weights over"
+        " the steps, from a small scoring layer: the weighted mean beside the max)",
+    )
+    attention_hidden: int = setting(64, "units of the attention pooling's scoring layer", min=1)
 
 
 @dataclass
@@ -104,6 +111,8 @@ class EncodedSet:
 Mode = Literal["augmented", "clean", "noisy", "noise_only", "half_word", "placed", "placed_half_word"]
 PLACED_MODES: tuple[Mode, ...] = ("placed", "placed_half_word")
 """Windows placed as the trigger places them (`RoomAugmenter`'s ``placed``)."""
+POOLINGS: tuple[str, ...] = ("mean+max", "attention")
+"""`WhisperTrainSettings.pooling`: mean+max pools once before training; attention trains on the steps."""
 
 
 def main(args: Any) -> int:
@@ -114,6 +123,7 @@ def main(args: Any) -> int:
         quantization=getattr(args, "quantization", None) or "float32",
         placed_copies=getattr(args, "placed_copies", None) or 0,
         placed_half_word_windows=getattr(args, "placed_half_words", None) or 0,
+        pooling=getattr(args, "pooling", None) or "mean+max",
         **({"epochs": args.epochs} if args.epochs else {}),
     )
     try:
@@ -139,6 +149,8 @@ def run(
     started = time.monotonic()
     if settings.quantization not in encoder.QUANTIZATIONS:
         raise TrainingError(f"quantization {settings.quantization!r} is not one of {encoder.QUANTIZATIONS}")
+    if settings.pooling not in POOLINGS:
+        raise TrainingError(f"pooling {settings.pooling!r} is not one of {POOLINGS}")
     if weights_path is None:
         weights_path, provenance = encoder.weights_source()
     else:
@@ -487,19 +499,33 @@ def _concat(sets: Sequence[EncodedSet]) -> EncodedSet:
 # -------------------------------------------------------------------------------------------------- head
 
 
-def build_head(steps: int, width: int, hidden: int, heads: int = 1) -> Any:
-    """Encoder features (steps, width) -> mean and max over time -> ``heads`` dense heads (hidden ReLU,
-    logits) -> their logits averaged -> probabilities: what ships (training is `train_dense_head`)."""
+def build_head(
+    steps: int, width: int, hidden: int, heads: int = 1, pooling: str = "mean+max", attention_hidden: int = 64
+) -> Any:
+    """Encoder features (steps, width) -> pooling -> ``heads`` dense heads (hidden ReLU, logits) -> their
+    logits averaged -> probabilities: what ships (training is `train_dense_head`). ``pooling`` mean+max is
+    shared by the heads; attention is each head's own (`AttentionPooling`: layers ``attention_i`` and
+    ``attention_score_i``) beside the shared max."""
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     import keras
 
     inputs = keras.Input((steps, width), name="encoded")
-    pooled = keras.layers.Concatenate(name="pool")(
-        [keras.layers.GlobalAveragePooling1D()(inputs), keras.layers.GlobalMaxPooling1D()(inputs)]
-    )
+    maximum = keras.layers.GlobalMaxPooling1D()(inputs)
+    mean_max = keras.layers.Concatenate(name="pool")([keras.layers.GlobalAveragePooling1D()(inputs), maximum])
+
+    def pooled(i: int) -> Any:
+        if pooling == "mean+max":
+            return mean_max
+        scores = keras.layers.Dense(1, use_bias=False, name=f"attention_score_{i}")(
+            keras.layers.Dense(attention_hidden, activation="tanh", name=f"attention_{i}")(inputs)
+        )
+        share = keras.layers.Softmax(axis=1, name=f"attention_weights_{i}")(scores)  # (steps, 1)
+        weighted = keras.layers.Reshape((width,))(keras.layers.Dot(axes=1)([share, inputs]))
+        return keras.layers.Concatenate(name=f"pool_{i}")([weighted, maximum])
+
     logits = [
         keras.layers.Dense(len(LABELS), name=f"logits_{i}")(
-            keras.layers.Dense(hidden, activation="relu", name=f"hidden_{i}")(pooled)
+            keras.layers.Dense(hidden, activation="relu", name=f"hidden_{i}")(pooled(i))
         )
         for i in range(heads)
     ]
@@ -508,49 +534,123 @@ def build_head(steps: int, width: int, hidden: int, heads: int = 1) -> Any:
 
 
 @dataclass
+class AttentionPooling:
+    """Softmax weights over the steps, ``a_t = softmax_t(tanh(x_t @ w + b) @ v)``; pools (n, steps, width)
+    encoder features into the weighted mean ``sum_t a_t x_t`` beside the max over time (2 x width, the size
+    of mean+max). ``v`` starts at zero: equal weights, so a head starts as a mean+max head."""
+
+    w: npt.NDArray[np.float32]
+    b: npt.NDArray[np.float32]
+    v: npt.NDArray[np.float32]
+
+    def weights(self, x: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """(n, steps) attention weights of (n, steps, width) features; each row sums to 1."""
+        return self._forward(x)[2]
+
+    def __call__(self, x: npt.NDArray[Any], chunk: int = 500) -> npt.NDArray[np.float32]:
+        """The pooled features (n, 2 x width) of float16 or float32 encoder features, a chunk at a time."""
+        if not len(x):
+            return np.zeros((0, 2 * x.shape[-1]), np.float32)
+        return np.concatenate(
+            [self.forward(x[i : i + chunk].astype(np.float32))[0] for i in range(0, len(x), chunk)]
+        )
+
+    def _forward(
+        self, x: npt.NDArray[np.float32]
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        tanh = np.tanh(x @ self.w + self.b)
+        scores = tanh @ self.v
+        share = np.exp(scores - scores.max(axis=1, keepdims=True))
+        share /= share.sum(axis=1, keepdims=True)
+        return x, tanh, share
+
+    def forward(self, x: npt.NDArray[np.float32]) -> tuple[npt.NDArray[np.float32], Any]:
+        """(pooled features, what `backward` needs) of float32 (n, steps, width) features."""
+        saved = self._forward(x)
+        share = saved[2]
+        weighted = (share[:, None, :] @ x)[:, 0]
+        return np.concatenate([weighted, x.max(axis=1)], axis=1), saved
+
+    def backward(
+        self, d_pooled: npt.NDArray[np.float32], saved: Any
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """Gradients (w, b, v) from the gradient of the pooled features (the max has no parameters)."""
+        x, tanh, share = saved
+        width, units = x.shape[2], tanh.shape[2]
+        d_share = (x @ d_pooled[:, :width, None])[:, :, 0]
+        d_scores = share * (d_share - np.sum(share * d_share, axis=1, keepdims=True))
+        d_v = d_scores.reshape(-1) @ tanh.reshape(-1, units)
+        d_pre = (d_scores[:, :, None] * self.v) * (1 - tanh * tanh)
+        d_w = x.reshape(-1, width).T @ d_pre.reshape(-1, units)
+        return d_w, d_pre.sum(axis=(0, 1)), d_v
+
+    def copy(self) -> AttentionPooling:
+        return AttentionPooling(self.w.copy(), self.b.copy(), self.v.copy())
+
+
+@dataclass
 class DenseHead:
-    """One head on the pooled encoder features: ``relu(x @ w1 + b1) @ w2 + b2`` are its logits."""
+    """One head on the pooled encoder features: ``relu(x @ w1 + b1) @ w2 + b2`` are its logits. With
+    ``pooling`` (attention) it takes the (n, steps, width) encoder features and pools them itself."""
 
     w1: npt.NDArray[np.float32]
     b1: npt.NDArray[np.float32]
     w2: npt.NDArray[np.float32]
     b2: npt.NDArray[np.float32]
+    pooling: AttentionPooling | None = None
 
-    def logits(self, x: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    def logits(self, x: npt.NDArray[Any]) -> npt.NDArray[np.float32]:
+        if self.pooling is not None:
+            x = self.pooling(x)
         return np.asarray(np.maximum(x @ self.w1 + self.b1, 0) @ self.w2 + self.b2, np.float32)
 
     def copy(self) -> DenseHead:
-        return DenseHead(self.w1.copy(), self.b1.copy(), self.w2.copy(), self.b2.copy())
+        pooling = None if self.pooling is None else self.pooling.copy()
+        return DenseHead(self.w1.copy(), self.b1.copy(), self.w2.copy(), self.b2.copy(), pooling)
 
 
 def train_dense_head(
-    x: npt.NDArray[np.float32],
+    x: npt.NDArray[Any],
     y: npt.NDArray[np.int64],
     weights: npt.NDArray[np.float32],
     settings: WhisperTrainSettings,
     seed: int,
 ) -> Iterator[tuple[int, DenseHead, float]]:
-    """Train one head on the pooled features, yielding (epoch, head, mean training loss) after each epoch.
+    """Train one head on the pooled features (or, with ``settings.pooling`` attention, on the (n, steps,
+    width) encoder features, pooled by the head's own `AttentionPooling`), yielding (epoch, head, mean
+    training loss) after each epoch.
 
     Adam (Keras' defaults), the step size cosine-decayed to 5 % over the run, Glorot-uniform weights,
-    dropout/2 on the input and dropout on the hidden layer, sample-weighted cross-entropy; with
+    dropout/2 on the (pooled) input and dropout on the hidden layer, sample-weighted cross-entropy; with
     ``settings.mixup`` each batch is mixed with itself shuffled (Beta(mixup, mixup) proportions, labels
     and weights mixed alike). numpy, because a Keras epoch costs 5 times the arithmetic on a busy 2-core
     machine and an ensemble trains several heads."""
     classes = len(LABELS)
     rng = np.random.default_rng([seed, 23])
 
-    def glorot(fan_in: int, fan_out: int) -> npt.NDArray[np.float32]:
+    def glorot(fan_in: int, fan_out: int, draw: np.random.Generator = rng) -> npt.NDArray[np.float32]:
         limit = np.sqrt(6 / (fan_in + fan_out))
-        return rng.uniform(-limit, limit, (fan_in, fan_out)).astype(np.float32)
+        return draw.uniform(-limit, limit, (fan_in, fan_out)).astype(np.float32)
 
+    pooling = None
+    if settings.pooling == "attention":
+        # Its own generator, so the dense layers' draws (and a mean+max head of the same seed) stay put.
+        units = settings.attention_hidden
+        pooling = AttentionPooling(
+            glorot(x.shape[2], units, np.random.default_rng([seed, 29])),
+            np.zeros(units, np.float32),
+            np.zeros(units, np.float32),
+        )
     head = DenseHead(
-        glorot(x.shape[1], settings.hidden),
+        glorot(x.shape[1] if pooling is None else 2 * x.shape[2], settings.hidden),
         np.zeros(settings.hidden, np.float32),
         glorot(settings.hidden, classes),
         np.zeros(classes, np.float32),
+        pooling,
     )
     params = [head.w1, head.b1, head.w2, head.b2]
+    if pooling is not None:
+        params += [pooling.w, pooling.b, pooling.v]
     first = [np.zeros_like(p) for p in params]
     second = [np.zeros_like(p) for p in params]
     targets = np.eye(classes, dtype=np.float32)
@@ -562,14 +662,19 @@ def train_dense_head(
         losses: list[float] = []
         for begin in range(0, len(y), settings.batch_size):
             batch = order[begin : begin + settings.batch_size]
-            xb, tb, wb = x[batch], targets[y[batch]], weights[batch]
+            xb, tb, wb = x[batch].astype(np.float32), targets[y[batch]], weights[batch]
             if settings.mixup > 0:
                 share = rng.beta(settings.mixup, settings.mixup, (len(batch), 1)).astype(np.float32)
                 pair = rng.permutation(len(batch))
-                xb = share * xb + (1 - share) * xb[pair]
+                mixed = share.reshape(-1, *[1] * (xb.ndim - 1))
+                xb = mixed * xb + (1 - mixed) * xb[pair]
                 tb = share * tb + (1 - share) * tb[pair]
                 wb = share[:, 0] * wb + (1 - share[:, 0]) * wb[pair]
-            xd = xb * ((rng.random(xb.shape, dtype=np.float32) < keep_in) / keep_in)
+            saved = None
+            if pooling is not None:
+                xb, saved = pooling.forward(xb)
+            in_mask = (rng.random(xb.shape, dtype=np.float32) < keep_in) / keep_in
+            xd = xb * in_mask
             pre = xd @ head.w1 + head.b1
             mask = (rng.random(pre.shape, dtype=np.float32) < keep) / keep
             hd = np.maximum(pre, 0) * mask
@@ -580,7 +685,9 @@ def train_dense_head(
             losses.append(float(np.sum(wb * -np.sum(tb * np.log(np.maximum(probs, 1e-7)), 1)) / len(batch)))
             dz = (probs - tb) * (wb / len(batch))[:, None]
             dh = (dz @ head.w2.T) * mask * (pre > 0)
-            grads = (xd.T @ dh, dh.sum(0), hd.T @ dz, dz.sum(0))
+            grads: tuple[npt.NDArray[Any], ...] = (xd.T @ dh, dh.sum(0), hd.T @ dz, dz.sum(0))
+            if pooling is not None:
+                grads += pooling.backward(np.asarray((dh @ head.w1.T) * in_mask, np.float32), saved)
             step += 1
             rate = settings.learning_rate * (0.05 + 0.475 * (1 + np.cos(np.pi * min(step, total) / total)))
             fix1, fix2 = 1 - 0.9**step, 1 - 0.999**step
@@ -653,10 +760,11 @@ def _softmax(logits: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
 
 @dataclass
 class _HeadJob:
-    x: npt.NDArray[np.float32]
+    x: npt.NDArray[Any]
+    """Pooled features (mean+max), or the (n, steps, width) encoder features (attention)."""
     y: npt.NDArray[np.int64]
     weights: npt.NDArray[np.float32]
-    val_x: npt.NDArray[np.float32]
+    val_x: npt.NDArray[Any]
     val_set: EncodedSet
     settings: WhisperTrainSettings
     started: float
@@ -718,8 +826,11 @@ def fit_head(
     into each head's last layer. Returns (the Keras ensemble head, per-epoch history averaged over the
     heads, unknown bias)."""
     global _HEAD_JOB
-    x = pool_all(train_set.x)
-    val_x = pool_all(val_set.x)
+    # mean+max pools once (an epoch is then a second of arithmetic); attention heads pool the steps
+    # themselves, every epoch (75 times the data).
+    pools_once = settings.pooling == "mean+max"
+    x = pool_all(train_set.x) if pools_once else train_set.x
+    val_x = pool_all(val_set.x) if pools_once else val_set.x
     weights = _class_weights(train_set.y)
     weights[train_set.y == LABELS.index("unknown")] *= settings.unknown_weight
     _HEAD_JOB = _HeadJob(x, train_set.y, weights, val_x, val_set, settings, started)
@@ -728,8 +839,10 @@ def fit_head(
         import multiprocessing
 
         # One process per head: the heads are independent, and on a shared machine the ensemble then
-        # trains in about the time of one head.
-        with multiprocessing.get_context("fork").Pool(settings.heads) as pool:
+        # trains in about the time of one head. An attention head is 75 times the arithmetic: as many
+        # processes as ``processes`` (the cores), not one per head.
+        workers = settings.heads if pools_once else min(settings.heads, settings.processes)
+        with multiprocessing.get_context("fork").Pool(workers) as pool:
             fitted = pool.map(_fit_one_head, indices, chunksize=1)
     else:
         fitted = [_fit_one_head(index) for index in indices]
@@ -746,16 +859,32 @@ def fit_head(
         f" at threshold {settings.threshold:g}",
         flush=True,
     )
-    shipped = build_head(train_set.x.shape[1], train_set.x.shape[2], settings.hidden, len(kept))
-    unknown = LABELS.index("unknown")
-    for index, head in enumerate(kept):
-        offsets = head.b2.copy()
-        offsets[unknown] += bias  # the mean of the heads' logits moves by the same bias
-        shipped.get_layer(f"hidden_{index}").set_weights([head.w1, head.b1])
-        shipped.get_layer(f"logits_{index}").set_weights([head.w2, offsets])
+    shipped = build_head(
+        train_set.x.shape[1],
+        train_set.x.shape[2],
+        settings.hidden,
+        len(kept),
+        settings.pooling,
+        settings.attention_hidden,
+    )
+    set_head_weights(shipped, kept, bias)
     length = min(len(h["loss"]) for h in histories)
     history = {k: [float(np.mean([h[k][i] for h in histories])) for i in range(length)] for k in histories[0]}
     return shipped, history, bias
+
+
+def set_head_weights(shipped: Any, heads: Sequence[DenseHead], unknown_bias: float) -> None:
+    """Write the numpy ``heads`` into `build_head`'s Keras model, ``unknown_bias`` added to each head's
+    unknown logit (the mean of the heads' logits moves by the same bias)."""
+    unknown = LABELS.index("unknown")
+    for index, head in enumerate(heads):
+        offsets = head.b2.copy()
+        offsets[unknown] += unknown_bias
+        shipped.get_layer(f"hidden_{index}").set_weights([head.w1, head.b1])
+        shipped.get_layer(f"logits_{index}").set_weights([head.w2, offsets])
+        if head.pooling is not None:
+            shipped.get_layer(f"attention_{index}").set_weights([head.pooling.w, head.pooling.b])
+            shipped.get_layer(f"attention_score_{index}").set_weights([head.pooling.v[:, None]])
 
 
 # ------------------------------------------------------------------------------------------------ report
@@ -776,8 +905,8 @@ def _sidecar(
         "handd_version": __version__,
         "architecture": "whisper",
         "description": (
-            f"Whisper tiny.en encoder (pretrained, frozen) + mean/max pooling + {settings.heads} dense heads"
-            " (logits averaged)"
+            f"Whisper tiny.en encoder (pretrained, frozen) + {_POOLING_WORDS[settings.pooling]} +"
+            f" {settings.heads} dense heads (logits averaged)"
         ),
         "labels": list(LABELS),
         "feature": PARAMS.to_dict(),
@@ -806,6 +935,9 @@ def _sidecar(
     }
     side.update(_tensor_entries(out))
     return side
+
+
+_POOLING_WORDS = {"mean+max": "mean/max pooling", "attention": "attention (each head's) and max pooling"}
 
 
 def _tensor_entries(model_path: Path) -> dict[str, Any]:
