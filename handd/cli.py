@@ -249,10 +249,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     train.add_argument(
         "--pooling",
-        choices=("mean+max", "attention"),
+        choices=("mean+max", "attention", "attention+mean"),
         default=None,
         help="whisper only: how each head pools the encoder's 75 steps (default mean+max; attention: a "
-        "learned softmax weighting of the steps, its weighted mean beside the max)",
+        "learned softmax weighting of the steps, its weighted mean beside the max; attention+mean: beside "
+        "the mean and the max)",
     )
     train.set_defaults(func=_train)
     return parser

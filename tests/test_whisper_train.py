@@ -176,26 +176,45 @@ def test_ensemble_graph_averages_the_heads_logits_with_the_bias() -> None:
     np.testing.assert_allclose(shipped.predict(encoded, verbose=0), expected, atol=1e-5)
 
 
-def _attention(width: int, units: int, seed: int, dtype: type = np.float32) -> train_whisper.AttentionPooling:
+def test_the_pooling_reaches_the_settings_from_the_command_line(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from handd import cli
+
+    seen: list[train_whisper.WhisperTrainSettings] = []
+    monkeypatch.setattr(train_whisper, "run", lambda data, out, settings, *rest: seen.append(settings))
+    for argv, pooling in ((["--pooling", "attention"], "attention"), ([], "mean+max")):
+        assert cli.main(["train", "data", "--arch", "whisper", *argv]) == 0
+        assert seen[-1].pooling == pooling
+    with pytest.raises(SystemExit):
+        cli.main(["train", "data", "--arch", "whisper", "--pooling", "conv"])
+    assert "invalid choice: 'conv'" in capsys.readouterr().err
+
+
+def _attention(
+    width: int, units: int, seed: int, dtype: type = np.float32, with_mean: bool = False
+) -> train_whisper.AttentionPooling:
     rng = np.random.default_rng(seed)
     return train_whisper.AttentionPooling(
         (rng.standard_normal((width, units)) * 0.5).astype(dtype),
         rng.standard_normal(units).astype(dtype),
         rng.standard_normal(units).astype(dtype),
+        with_mean,
     )
 
 
-def test_attention_pooling_weights_and_gradients() -> None:
+@pytest.mark.parametrize("with_mean", [False, True])
+def test_attention_pooling_weights_and_gradients(with_mean: bool) -> None:
     """The steps' weights sum to 1; equal weights (v 0) pool as mean+max; the gradients are the loss's."""
     rng = np.random.default_rng(4)
     x = rng.standard_normal((6, 5, 8))
-    pooling = _attention(8, 4, 0, np.float64)  # float64: for the finite differences
+    pooling = _attention(8, 4, 0, np.float64, with_mean)  # float64: for the finite differences
     share = pooling.weights(x)
     assert share.shape == (6, 5) and share.min() > 0
     np.testing.assert_allclose(share.sum(axis=1), 1, atol=1e-12)
     pooled, saved = pooling.forward(x)
-    assert pooled.shape == (6, 16)
-    np.testing.assert_allclose(pooled[:, 8:], x.max(axis=1))
+    assert pooled.shape == (6, 24 if with_mean else 16)
+    np.testing.assert_allclose(pooled[:, 8:], encoder.pooled(x) if with_mean else x.max(axis=1))
     flat = train_whisper.AttentionPooling(pooling.w, pooling.b, np.zeros(4))
     np.testing.assert_allclose(flat(x), encoder.pooled(x), atol=1e-6)
     upstream = rng.standard_normal(pooled.shape)
@@ -245,24 +264,26 @@ def test_attention_head_learns_where_the_word_is() -> None:
     assert accuracy["attention"] > 0.9 and accuracy["attention"] > accuracy["mean+max"] + 0.05, accuracy
 
 
-def test_exported_attention_model_is_the_numpy_heads(tmp_path: Path) -> None:
+@pytest.mark.parametrize("pooling", ["attention", "attention+mean"])
+def test_exported_attention_model_is_the_numpy_heads(tmp_path: Path, pooling: str) -> None:
     """Encoder + attention heads in one TFLite graph (LiteRT): its scores are the numpy heads' averaged
     logits with the unknown bias, its embedding the encoder's mean and max, as the enrollment needs."""
     weights = encoder.EncoderWeights.from_ct2(encoder.random_weights(width=16, heads=2, layers=1))
     frames = features.WHISPER.shape[1]
     steps, width, units, hidden = weights.steps(frames), weights.width, 4, 6
+    with_mean = pooling == "attention+mean"
     rng = np.random.default_rng(6)
     heads = [
         train_whisper.DenseHead(
-            rng.standard_normal((2 * width, hidden)).astype(np.float32),
+            rng.standard_normal(((3 if with_mean else 2) * width, hidden)).astype(np.float32),
             rng.standard_normal(hidden).astype(np.float32),
             rng.standard_normal((hidden, len(LABELS))).astype(np.float32),
             rng.standard_normal(len(LABELS)).astype(np.float32),
-            _attention(width, units, seed),
+            _attention(width, units, seed, with_mean=with_mean),
         )
         for seed in (1, 2)
     ]
-    shipped = train_whisper.build_head(steps, width, hidden, 2, "attention", units)
+    shipped = train_whisper.build_head(steps, width, hidden, 2, pooling, units)
     bias = 0.75
     train_whisper.set_head_weights(shipped, heads, bias)
     model = tmp_path / "attention.tflite"
@@ -285,7 +306,7 @@ def test_exported_attention_model_is_the_numpy_heads(tmp_path: Path) -> None:
     np.testing.assert_allclose(np.stack(embeddings), encoder.pooled(encoded), atol=1e-4)
 
 
-@pytest.mark.parametrize("pooling", ["mean+max", "attention"])
+@pytest.mark.parametrize("pooling", ["mean+max", "attention", "attention+mean"])
 def test_fit_head_is_the_same_in_one_process_or_one_per_head(pooling: str) -> None:
     """The ensemble's heads are seeded by their index, not by the worker that trains them."""
     rng = np.random.default_rng(5)

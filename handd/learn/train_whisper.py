@@ -90,7 +90,8 @@ class WhisperTrainSettings:
     pooling: str = setting(
         "mean+max",
         "how a head pools the encoder's steps: mean+max, or attention (each head's own softmax weights over"
-        " the steps, from a small scoring layer: the weighted mean beside the max)",
+        " the steps, from a small scoring layer: the weighted mean beside the max), or attention+mean (the"
+        " weighted mean beside the mean and the max)",
     )
     attention_hidden: int = setting(64, "units of the attention pooling's scoring layer", min=1)
 
@@ -111,8 +112,9 @@ class EncodedSet:
 Mode = Literal["augmented", "clean", "noisy", "noise_only", "half_word", "placed", "placed_half_word"]
 PLACED_MODES: tuple[Mode, ...] = ("placed", "placed_half_word")
 """Windows placed as the trigger places them (`RoomAugmenter`'s ``placed``)."""
-POOLINGS: tuple[str, ...] = ("mean+max", "attention")
-"""`WhisperTrainSettings.pooling`: mean+max pools once before training; attention trains on the steps."""
+POOLINGS: tuple[str, ...] = ("mean+max", "attention", "attention+mean")
+"""`WhisperTrainSettings.pooling`: mean+max pools once before training; attention (weighted mean and max)
+and attention+mean (weighted mean, mean and max) train on the steps."""
 
 
 def main(args: Any) -> int:
@@ -516,12 +518,13 @@ def build_head(
     def pooled(i: int) -> Any:
         if pooling == "mean+max":
             return mean_max
+        kept = [mean_max] if pooling == "attention+mean" else [maximum]
         scores = keras.layers.Dense(1, use_bias=False, name=f"attention_score_{i}")(
             keras.layers.Dense(attention_hidden, activation="tanh", name=f"attention_{i}")(inputs)
         )
         share = keras.layers.Softmax(axis=1, name=f"attention_weights_{i}")(scores)  # (steps, 1)
         weighted = keras.layers.Reshape((width,))(keras.layers.Dot(axes=1)([share, inputs]))
-        return keras.layers.Concatenate(name=f"pool_{i}")([weighted, maximum])
+        return keras.layers.Concatenate(name=f"pool_{i}")([weighted, *kept])
 
     logits = [
         keras.layers.Dense(len(LABELS), name=f"logits_{i}")(
@@ -537,11 +540,13 @@ def build_head(
 class AttentionPooling:
     """Softmax weights over the steps, ``a_t = softmax_t(tanh(x_t @ w + b) @ v)``; pools (n, steps, width)
     encoder features into the weighted mean ``sum_t a_t x_t`` beside the max over time (2 x width, the size
-    of mean+max). ``v`` starts at zero: equal weights, so a head starts as a mean+max head."""
+    of mean+max), or with ``with_mean`` beside the mean and the max (3 x width). ``v`` starts at zero: equal
+    weights, so a head starts as a mean+max head (or one that sees the mean twice)."""
 
     w: npt.NDArray[np.float32]
     b: npt.NDArray[np.float32]
     v: npt.NDArray[np.float32]
+    with_mean: bool = False
 
     def weights(self, x: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         """(n, steps) attention weights of (n, steps, width) features; each row sums to 1."""
@@ -550,7 +555,7 @@ class AttentionPooling:
     def __call__(self, x: npt.NDArray[Any], chunk: int = 500) -> npt.NDArray[np.float32]:
         """The pooled features (n, 2 x width) of float16 or float32 encoder features, a chunk at a time."""
         if not len(x):
-            return np.zeros((0, 2 * x.shape[-1]), np.float32)
+            return np.zeros((0, (3 if self.with_mean else 2) * x.shape[-1]), np.float32)
         return np.concatenate(
             [self.forward(x[i : i + chunk].astype(np.float32))[0] for i in range(0, len(x), chunk)]
         )
@@ -569,12 +574,13 @@ class AttentionPooling:
         saved = self._forward(x)
         share = saved[2]
         weighted = (share[:, None, :] @ x)[:, 0]
-        return np.concatenate([weighted, x.max(axis=1)], axis=1), saved
+        kept = [x.mean(axis=1), x.max(axis=1)] if self.with_mean else [x.max(axis=1)]
+        return np.concatenate([weighted, *kept], axis=1), saved
 
     def backward(
         self, d_pooled: npt.NDArray[np.float32], saved: Any
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """Gradients (w, b, v) from the gradient of the pooled features (the max has no parameters)."""
+        """Gradients (w, b, v) from the gradient of the pooled features (mean and max have no parameters)."""
         x, tanh, share = saved
         width, units = x.shape[2], tanh.shape[2]
         d_share = (x @ d_pooled[:, :width, None])[:, :, 0]
@@ -585,7 +591,7 @@ class AttentionPooling:
         return d_w, d_pre.sum(axis=(0, 1)), d_v
 
     def copy(self) -> AttentionPooling:
-        return AttentionPooling(self.w.copy(), self.b.copy(), self.v.copy())
+        return AttentionPooling(self.w.copy(), self.b.copy(), self.v.copy(), self.with_mean)
 
 
 @dataclass
@@ -633,16 +639,19 @@ def train_dense_head(
         return draw.uniform(-limit, limit, (fan_in, fan_out)).astype(np.float32)
 
     pooling = None
-    if settings.pooling == "attention":
+    if settings.pooling != "mean+max":
         # Its own generator, so the dense layers' draws (and a mean+max head of the same seed) stay put.
         units = settings.attention_hidden
         pooling = AttentionPooling(
             glorot(x.shape[2], units, np.random.default_rng([seed, 29])),
             np.zeros(units, np.float32),
             np.zeros(units, np.float32),
+            with_mean=settings.pooling == "attention+mean",
         )
     head = DenseHead(
-        glorot(x.shape[1] if pooling is None else 2 * x.shape[2], settings.hidden),
+        glorot(
+            x.shape[1] if pooling is None else (3 if pooling.with_mean else 2) * x.shape[2], settings.hidden
+        ),
         np.zeros(settings.hidden, np.float32),
         glorot(settings.hidden, classes),
         np.zeros(classes, np.float32),
@@ -937,7 +946,11 @@ def _sidecar(
     return side
 
 
-_POOLING_WORDS = {"mean+max": "mean/max pooling", "attention": "attention (each head's) and max pooling"}
+_POOLING_WORDS = {
+    "mean+max": "mean/max pooling",
+    "attention": "attention (each head's) and max pooling",
+    "attention+mean": "attention (each head's), mean and max pooling",
+}
 
 
 def _tensor_entries(model_path: Path) -> dict[str, Any]:
