@@ -249,11 +249,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     train.add_argument(
         "--pooling",
-        choices=("mean+max", "attention", "attention+mean"),
+        choices=("mean+max", "attention", "attention+mean", "conv"),
         default=None,
         help="whisper only: how each head pools the encoder's 75 steps (default mean+max; attention: a "
         "learned softmax weighting of the steps, its weighted mean beside the max; attention+mean: beside "
-        "the mean and the max)",
+        "the mean and the max; conv: the mean and max of a temporal convolution of the steps, kernel 3, "
+        "64 channels, beside the mean and the max)",
     )
     train.set_defaults(func=_train)
     return parser

@@ -11,6 +11,7 @@ import csv
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -183,12 +184,16 @@ def test_the_pooling_reaches_the_settings_from_the_command_line(
 
     seen: list[train_whisper.WhisperTrainSettings] = []
     monkeypatch.setattr(train_whisper, "run", lambda data, out, settings, *rest: seen.append(settings))
-    for argv, pooling in ((["--pooling", "attention"], "attention"), ([], "mean+max")):
+    for argv, pooling in (
+        (["--pooling", "attention"], "attention"),
+        (["--pooling", "conv"], "conv"),
+        ([], "mean+max"),
+    ):
         assert cli.main(["train", "data", "--arch", "whisper", *argv]) == 0
         assert seen[-1].pooling == pooling
     with pytest.raises(SystemExit):
-        cli.main(["train", "data", "--arch", "whisper", "--pooling", "conv"])
-    assert "invalid choice: 'conv'" in capsys.readouterr().err
+        cli.main(["train", "data", "--arch", "whisper", "--pooling", "lstm"])
+    assert "invalid choice: 'lstm'" in capsys.readouterr().err
 
 
 def _attention(
@@ -203,24 +208,23 @@ def _attention(
     )
 
 
-@pytest.mark.parametrize("with_mean", [False, True])
-def test_attention_pooling_weights_and_gradients(with_mean: bool) -> None:
-    """The steps' weights sum to 1; equal weights (v 0) pool as mean+max; the gradients are the loss's."""
-    rng = np.random.default_rng(4)
-    x = rng.standard_normal((6, 5, 8))
-    pooling = _attention(8, 4, 0, np.float64, with_mean)  # float64: for the finite differences
-    share = pooling.weights(x)
-    assert share.shape == (6, 5) and share.min() > 0
-    np.testing.assert_allclose(share.sum(axis=1), 1, atol=1e-12)
+def _conv(
+    width: int, channels: int, seed: int, dtype: type = np.float32, span: int = 3
+) -> train_whisper.ConvPooling:
+    rng = np.random.default_rng(seed)
+    return train_whisper.ConvPooling(
+        (rng.standard_normal((span, width, channels)) * 0.5).astype(dtype),
+        (rng.standard_normal(channels) * 0.3).astype(dtype),
+    )
+
+
+def _gradients_match(pooling: Any, x: np.ndarray, names: tuple[str, ...], seed: int) -> None:
+    """``pooling.backward`` of a random upstream gradient against central finite differences."""
     pooled, saved = pooling.forward(x)
-    assert pooled.shape == (6, 24 if with_mean else 16)
-    np.testing.assert_allclose(pooled[:, 8:], encoder.pooled(x) if with_mean else x.max(axis=1))
-    flat = train_whisper.AttentionPooling(pooling.w, pooling.b, np.zeros(4))
-    np.testing.assert_allclose(flat(x), encoder.pooled(x), atol=1e-6)
-    upstream = rng.standard_normal(pooled.shape)
+    upstream = np.random.default_rng(seed).standard_normal(pooled.shape)
     grads = pooling.backward(upstream, saved)
     step = 1e-6
-    for name, grad in zip(("w", "b", "v"), grads, strict=True):
+    for name, grad in zip(names, grads, strict=True):
         param = getattr(pooling, name)
         numeric = np.zeros_like(param)
         for index in np.ndindex(param.shape):
@@ -232,6 +236,72 @@ def test_attention_pooling_weights_and_gradients(with_mean: bool) -> None:
             param[index] = kept
             numeric[index] = (above - below) / (2 * step)
         np.testing.assert_allclose(grad, numeric, atol=1e-6, err_msg=name)
+
+
+def test_conv_pooling_values_and_gradients() -> None:
+    """Mean+max of the steps, then the mean and max of the ReLU convolution (no padding: 5 - 3 + 1 steps,
+    as a direct sum over the taps), and the gradients are the loss's."""
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((6, 5, 8))
+    pooling = _conv(8, 4, 0, np.float64)  # float64: for the finite differences
+    pooled, _ = pooling.forward(x)
+    assert pooled.shape == (6, pooling.size) == (6, 24)
+    np.testing.assert_allclose(pooled[:, :16], encoder.pooled(x))
+    direct = np.stack(
+        [np.maximum(sum(x[:, t + k] @ pooling.kernel[k] for k in range(3)) + pooling.b, 0) for t in range(3)],
+        axis=1,
+    )
+    assert direct.min() == 0 and direct.max() > 0  # some units off, some on: both halves of the ReLU
+    np.testing.assert_allclose(pooled[:, 16:], np.concatenate([direct.mean(1), direct.max(1)], 1), atol=1e-12)
+    np.testing.assert_allclose(pooling(x.astype(np.float32), chunk=4), pooled, atol=1e-5)
+    _gradients_match(pooling, x, ("kernel", "b"), 1)
+
+
+def test_conv_head_hears_the_order_of_the_steps() -> None:
+    """Two classes told only by which of two sounds comes first: mean+max sees the same steps in both and
+    guesses, the convolution (kernel 3) hears the order."""
+    rng = np.random.default_rng(8)
+    sounds = rng.standard_normal((2, 6)).astype(np.float32) * 1.5
+
+    def sequences(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        draw = np.random.default_rng(seed)
+        y = draw.integers(0, 2, n)
+        x = 0.3 * draw.standard_normal((n, 10, 6)).astype(np.float32)
+        where = draw.integers(0, 9, n)
+        x[np.arange(n), where] += sounds[y]
+        x[np.arange(n), where + 1] += sounds[1 - y]
+        return x.astype(np.float16), y.astype(np.int64)
+
+    x, y = sequences(3000, 0)
+    test_x, test_y = sequences(600, 1)
+    weights = np.ones(len(y), np.float32)
+    accuracy = {}
+    for pooling in ("mean+max", "conv"):
+        settings = train_whisper.WhisperTrainSettings(
+            epochs=10, batch_size=64, hidden=32, learning_rate=3e-3, pooling=pooling, conv_channels=8
+        )
+        train_x = train_whisper.pool_all(x) if pooling == "mean+max" else x
+        *_, (_, head, _) = train_whisper.train_dense_head(train_x, y, weights, settings, 0)
+        seen = train_whisper.pool_all(test_x) if pooling == "mean+max" else test_x
+        accuracy[pooling] = float(np.mean(np.argmax(head.logits(seen), 1) == test_y))
+    assert accuracy["conv"] > 0.9 and accuracy["mean+max"] < 0.7, accuracy
+
+
+@pytest.mark.parametrize("with_mean", [False, True])
+def test_attention_pooling_weights_and_gradients(with_mean: bool) -> None:
+    """The steps' weights sum to 1; equal weights (v 0) pool as mean+max; the gradients are the loss's."""
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((6, 5, 8))
+    pooling = _attention(8, 4, 0, np.float64, with_mean)  # float64: for the finite differences
+    share = pooling.weights(x)
+    assert share.shape == (6, 5) and share.min() > 0
+    np.testing.assert_allclose(share.sum(axis=1), 1, atol=1e-12)
+    pooled, _ = pooling.forward(x)
+    assert pooled.shape == (6, 24 if with_mean else 16)
+    np.testing.assert_allclose(pooled[:, 8:], encoder.pooled(x) if with_mean else x.max(axis=1))
+    flat = train_whisper.AttentionPooling(pooling.w, pooling.b, np.zeros(4))
+    np.testing.assert_allclose(flat(x), encoder.pooled(x), atol=1e-6)
+    _gradients_match(pooling, x, ("w", "b", "v"), 5)
 
 
 def test_attention_head_learns_where_the_word_is() -> None:
@@ -264,26 +334,32 @@ def test_attention_head_learns_where_the_word_is() -> None:
     assert accuracy["attention"] > 0.9 and accuracy["attention"] > accuracy["mean+max"] + 0.05, accuracy
 
 
-@pytest.mark.parametrize("pooling", ["attention", "attention+mean"])
-def test_exported_attention_model_is_the_numpy_heads(tmp_path: Path, pooling: str) -> None:
-    """Encoder + attention heads in one TFLite graph (LiteRT): its scores are the numpy heads' averaged
-    logits with the unknown bias, its embedding the encoder's mean and max, as the enrollment needs."""
+@pytest.mark.parametrize("pooling", ["attention", "attention+mean", "conv"])
+def test_exported_pooling_model_is_the_numpy_heads(tmp_path: Path, pooling: str) -> None:
+    """Encoder + attention or conv heads in one TFLite graph (LiteRT): its scores are the numpy heads'
+    averaged logits with the unknown bias, its embedding the encoder's mean and max, as the enrollment
+    needs."""
     weights = encoder.EncoderWeights.from_ct2(encoder.random_weights(width=16, heads=2, layers=1))
     frames = features.WHISPER.shape[1]
     steps, width, units, hidden = weights.steps(frames), weights.width, 4, 6
-    with_mean = pooling == "attention+mean"
     rng = np.random.default_rng(6)
+    poolings = [
+        _conv(width, units, seed)
+        if pooling == "conv"
+        else _attention(width, units, seed, with_mean=pooling == "attention+mean")
+        for seed in (1, 2)
+    ]
     heads = [
         train_whisper.DenseHead(
-            rng.standard_normal(((3 if with_mean else 2) * width, hidden)).astype(np.float32),
+            rng.standard_normal((each.size, hidden)).astype(np.float32),
             rng.standard_normal(hidden).astype(np.float32),
             rng.standard_normal((hidden, len(LABELS))).astype(np.float32),
             rng.standard_normal(len(LABELS)).astype(np.float32),
-            _attention(width, units, seed, with_mean=with_mean),
+            each,
         )
-        for seed in (1, 2)
+        for each in poolings
     ]
-    shipped = train_whisper.build_head(steps, width, hidden, 2, pooling, units)
+    shipped = train_whisper.build_head(steps, width, hidden, 2, pooling, units, conv_channels=units)
     bias = 0.75
     train_whisper.set_head_weights(shipped, heads, bias)
     model = tmp_path / "attention.tflite"
@@ -306,7 +382,7 @@ def test_exported_attention_model_is_the_numpy_heads(tmp_path: Path, pooling: st
     np.testing.assert_allclose(np.stack(embeddings), encoder.pooled(encoded), atol=1e-4)
 
 
-@pytest.mark.parametrize("pooling", ["mean+max", "attention", "attention+mean"])
+@pytest.mark.parametrize("pooling", ["mean+max", "attention", "attention+mean", "conv"])
 def test_fit_head_is_the_same_in_one_process_or_one_per_head(pooling: str) -> None:
     """The ensemble's heads are seeded by their index, not by the worker that trains them."""
     rng = np.random.default_rng(5)

@@ -12,7 +12,8 @@
 3. The head (mean and max over time, dense, dropout, dense) trains on the cached features in minutes; the
    epoch and the unknown bias are chosen on the validation speakers, speaker-balanced (each speaker weighs
    the same within a class), at the daemon's threshold. ``pooling`` attention replaces the mean by a
-   learned softmax weighting of the steps (`AttentionPooling`), trained with the head on the steps.
+   learned softmax weighting of the steps (`AttentionPooling`), trained with the head on the steps;
+   ``pooling`` conv adds the mean and max of a small temporal convolution over the steps (`ConvPooling`).
 4. Encoder and head are converted into one TFLite graph with two outputs (scores and the pooled encoder
    features, the embedding); the sidecar carries the feature (Whisper's log-mel, 1.5 s), provenance (the
    wheel and the sha256 of its weights file), licence, metrics per split and per source.
@@ -91,9 +92,12 @@ class WhisperTrainSettings:
         "mean+max",
         "how a head pools the encoder's steps: mean+max, or attention (each head's own softmax weights over"
         " the steps, from a small scoring layer: the weighted mean beside the max), or attention+mean (the"
-        " weighted mean beside the mean and the max)",
+        " weighted mean beside the mean and the max), or conv (the mean and max over time of a temporal"
+        " convolution of the steps, beside the encoder's own mean and max)",
     )
     attention_hidden: int = setting(64, "units of the attention pooling's scoring layer", min=1)
+    conv_channels: int = setting(64, "output channels of the conv pooling's temporal convolution", min=1)
+    conv_kernel: int = setting(3, "steps the conv pooling's temporal convolution spans", min=1)
 
 
 @dataclass
@@ -112,9 +116,10 @@ class EncodedSet:
 Mode = Literal["augmented", "clean", "noisy", "noise_only", "half_word", "placed", "placed_half_word"]
 PLACED_MODES: tuple[Mode, ...] = ("placed", "placed_half_word")
 """Windows placed as the trigger places them (`RoomAugmenter`'s ``placed``)."""
-POOLINGS: tuple[str, ...] = ("mean+max", "attention", "attention+mean")
-"""`WhisperTrainSettings.pooling`: mean+max pools once before training; attention (weighted mean and max)
-and attention+mean (weighted mean, mean and max) train on the steps."""
+POOLINGS: tuple[str, ...] = ("mean+max", "attention", "attention+mean", "conv")
+"""`WhisperTrainSettings.pooling`: mean+max pools once before training; attention (weighted mean and max),
+attention+mean (weighted mean, mean and max) and conv (mean and max, and those of a temporal convolution)
+train on the steps."""
 
 
 def main(args: Any) -> int:
@@ -502,12 +507,20 @@ def _concat(sets: Sequence[EncodedSet]) -> EncodedSet:
 
 
 def build_head(
-    steps: int, width: int, hidden: int, heads: int = 1, pooling: str = "mean+max", attention_hidden: int = 64
+    steps: int,
+    width: int,
+    hidden: int,
+    heads: int = 1,
+    pooling: str = "mean+max",
+    attention_hidden: int = 64,
+    conv_channels: int = 64,
+    conv_kernel: int = 3,
 ) -> Any:
     """Encoder features (steps, width) -> pooling -> ``heads`` dense heads (hidden ReLU, logits) -> their
     logits averaged -> probabilities: what ships (training is `train_dense_head`). ``pooling`` mean+max is
     shared by the heads; attention is each head's own (`AttentionPooling`: layers ``attention_i`` and
-    ``attention_score_i``) beside the shared max."""
+    ``attention_score_i``) beside the shared max; conv each head's own convolution (`ConvPooling`: layer
+    ``conv_i``) beside the shared mean+max."""
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     import keras
 
@@ -518,6 +531,12 @@ def build_head(
     def pooled(i: int) -> Any:
         if pooling == "mean+max":
             return mean_max
+        if pooling == "conv":
+            conv = keras.layers.Conv1D(conv_channels, conv_kernel, activation="relu", name=f"conv_{i}")(
+                inputs
+            )
+            over_time = [keras.layers.GlobalAveragePooling1D()(conv), keras.layers.GlobalMaxPooling1D()(conv)]
+            return keras.layers.Concatenate(name=f"pool_{i}")([mean_max, *over_time])
         kept = [mean_max] if pooling == "attention+mean" else [maximum]
         scores = keras.layers.Dense(1, use_bias=False, name=f"attention_score_{i}")(
             keras.layers.Dense(attention_hidden, activation="tanh", name=f"attention_{i}")(inputs)
@@ -590,20 +609,95 @@ class AttentionPooling:
         d_w = x.reshape(-1, width).T @ d_pre.reshape(-1, units)
         return d_w, d_pre.sum(axis=(0, 1)), d_v
 
+    @property
+    def size(self) -> int:
+        """Pooled values per window."""
+        return (3 if self.with_mean else 2) * int(self.w.shape[0])
+
+    @property
+    def parameters(self) -> list[npt.NDArray[np.float32]]:
+        """The trained arrays, in `backward`'s order (updated in place)."""
+        return [self.w, self.b, self.v]
+
     def copy(self) -> AttentionPooling:
         return AttentionPooling(self.w.copy(), self.b.copy(), self.v.copy(), self.with_mean)
 
 
 @dataclass
+class ConvPooling:
+    """A temporal convolution over the steps, ``c_t = relu(sum_k x_(t+k) @ kernel[k] + b)`` (no padding:
+    steps - kernel + 1 outputs of ``channels`` each), pooled by its mean and max over time beside the
+    encoder's own mean and max: 2 x width + 2 x channels values, the first 2 x width of them mean+max.
+    ``kernel`` is (kernel steps, width, channels), Keras' Conv1D layout."""
+
+    kernel: npt.NDArray[np.float32]
+    b: npt.NDArray[np.float32]
+
+    def convolved(self, x: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """(n, steps - kernel + 1, channels) ReLU outputs of (n, steps, width) float32 features."""
+        span, width, channels = self.kernel.shape
+        outputs = x.shape[1] - span + 1
+        # One matmul against every tap's weights side by side, then the taps shifted and summed.
+        taps = x @ self.kernel.transpose(1, 0, 2).reshape(width, span * channels)
+        pre = self.b + sum(taps[:, k : k + outputs, k * channels : (k + 1) * channels] for k in range(span))
+        return np.maximum(pre, 0)
+
+    def __call__(self, x: npt.NDArray[Any], chunk: int = 500) -> npt.NDArray[np.float32]:
+        """The pooled features of float16 or float32 encoder features, a chunk at a time."""
+        if not len(x):
+            return np.zeros((0, self.size), np.float32)
+        return np.concatenate(
+            [self.forward(x[i : i + chunk].astype(np.float32))[0] for i in range(0, len(x), chunk)]
+        )
+
+    def forward(self, x: npt.NDArray[np.float32]) -> tuple[npt.NDArray[np.float32], Any]:
+        """(pooled features, what `backward` needs) of float32 (n, steps, width) features."""
+        conv = self.convolved(x)
+        pooled = np.concatenate([x.mean(axis=1), x.max(axis=1), conv.mean(axis=1), conv.max(axis=1)], axis=1)
+        return pooled, (x, conv, conv.argmax(axis=1))
+
+    def backward(
+        self, d_pooled: npt.NDArray[np.float32], saved: Any
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """Gradients (kernel, b) from the gradient of the pooled features (the encoder's mean and max have
+        no parameters); the max's gradient goes to the step that gave it."""
+        x, conv, at_max = saved
+        span, width, channels = self.kernel.shape
+        n, outputs, _ = conv.shape
+        d_mean, d_max = d_pooled[:, 2 * width : 2 * width + channels], d_pooled[:, 2 * width + channels :]
+        d_conv = np.repeat(d_mean[:, None, :] / outputs, outputs, axis=1)
+        d_conv[np.arange(n)[:, None], at_max, np.arange(channels)[None, :]] += d_max
+        d_pre = d_conv * (conv > 0)
+        d_taps = np.zeros((n, x.shape[1], span * channels), d_pre.dtype)
+        for k in range(span):
+            d_taps[:, k : k + outputs, k * channels : (k + 1) * channels] = d_pre
+        d_side_by_side = x.reshape(-1, width).T @ d_taps.reshape(-1, span * channels)
+        return d_side_by_side.reshape(width, span, channels).transpose(1, 0, 2), d_pre.sum(axis=(0, 1))
+
+    @property
+    def size(self) -> int:
+        """Pooled values per window."""
+        return 2 * int(self.kernel.shape[1]) + 2 * int(self.kernel.shape[2])
+
+    @property
+    def parameters(self) -> list[npt.NDArray[np.float32]]:
+        """The trained arrays, in `backward`'s order (updated in place)."""
+        return [self.kernel, self.b]
+
+    def copy(self) -> ConvPooling:
+        return ConvPooling(self.kernel.copy(), self.b.copy())
+
+
+@dataclass
 class DenseHead:
     """One head on the pooled encoder features: ``relu(x @ w1 + b1) @ w2 + b2`` are its logits. With
-    ``pooling`` (attention) it takes the (n, steps, width) encoder features and pools them itself."""
+    ``pooling`` (attention, conv) it takes the (n, steps, width) encoder features and pools them itself."""
 
     w1: npt.NDArray[np.float32]
     b1: npt.NDArray[np.float32]
     w2: npt.NDArray[np.float32]
     b2: npt.NDArray[np.float32]
-    pooling: AttentionPooling | None = None
+    pooling: AttentionPooling | ConvPooling | None = None
 
     def logits(self, x: npt.NDArray[Any]) -> npt.NDArray[np.float32]:
         if self.pooling is not None:
@@ -622,9 +716,9 @@ def train_dense_head(
     settings: WhisperTrainSettings,
     seed: int,
 ) -> Iterator[tuple[int, DenseHead, float]]:
-    """Train one head on the pooled features (or, with ``settings.pooling`` attention, on the (n, steps,
-    width) encoder features, pooled by the head's own `AttentionPooling`), yielding (epoch, head, mean
-    training loss) after each epoch.
+    """Train one head on the pooled features (or, with ``settings.pooling`` attention or conv, on the (n,
+    steps, width) encoder features, pooled by the head's own `AttentionPooling` or `ConvPooling`), yielding
+    (epoch, head, mean training loss) after each epoch.
 
     Adam (Keras' defaults), the step size cosine-decayed to 5 % over the run, Glorot-uniform weights,
     dropout/2 on the (pooled) input and dropout on the hidden layer, sample-weighted cross-entropy; with
@@ -638,8 +732,17 @@ def train_dense_head(
         limit = np.sqrt(6 / (fan_in + fan_out))
         return draw.uniform(-limit, limit, (fan_in, fan_out)).astype(np.float32)
 
-    pooling = None
-    if settings.pooling != "mean+max":
+    pooling: AttentionPooling | ConvPooling | None = None
+    if settings.pooling == "conv":
+        # Glorot over the kernel's fan-in and fan-out, as Keras' Conv1D; its own generator, as below.
+        span, channels = settings.conv_kernel, settings.conv_channels
+        limit = np.sqrt(6 / (span * x.shape[2] + span * channels))
+        draw = np.random.default_rng([seed, 31])
+        pooling = ConvPooling(
+            draw.uniform(-limit, limit, (span, x.shape[2], channels)).astype(np.float32),
+            np.zeros(channels, np.float32),
+        )
+    elif settings.pooling != "mean+max":
         # Its own generator, so the dense layers' draws (and a mean+max head of the same seed) stay put.
         units = settings.attention_hidden
         pooling = AttentionPooling(
@@ -649,9 +752,7 @@ def train_dense_head(
             with_mean=settings.pooling == "attention+mean",
         )
     head = DenseHead(
-        glorot(
-            x.shape[1] if pooling is None else (3 if pooling.with_mean else 2) * x.shape[2], settings.hidden
-        ),
+        glorot(x.shape[1] if pooling is None else pooling.size, settings.hidden),
         np.zeros(settings.hidden, np.float32),
         glorot(settings.hidden, classes),
         np.zeros(classes, np.float32),
@@ -659,7 +760,7 @@ def train_dense_head(
     )
     params = [head.w1, head.b1, head.w2, head.b2]
     if pooling is not None:
-        params += [pooling.w, pooling.b, pooling.v]
+        params += pooling.parameters
     first = [np.zeros_like(p) for p in params]
     second = [np.zeros_like(p) for p in params]
     targets = np.eye(classes, dtype=np.float32)
@@ -770,7 +871,7 @@ def _softmax(logits: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
 @dataclass
 class _HeadJob:
     x: npt.NDArray[Any]
-    """Pooled features (mean+max), or the (n, steps, width) encoder features (attention)."""
+    """Pooled features (mean+max), or the (n, steps, width) encoder features (attention, conv)."""
     y: npt.NDArray[np.int64]
     weights: npt.NDArray[np.float32]
     val_x: npt.NDArray[Any]
@@ -835,8 +936,8 @@ def fit_head(
     into each head's last layer. Returns (the Keras ensemble head, per-epoch history averaged over the
     heads, unknown bias)."""
     global _HEAD_JOB
-    # mean+max pools once (an epoch is then a second of arithmetic); attention heads pool the steps
-    # themselves, every epoch (75 times the data).
+    # mean+max pools once (an epoch is then a second of arithmetic); attention and conv heads pool the
+    # steps themselves, every epoch (75 times the data).
     pools_once = settings.pooling == "mean+max"
     x = pool_all(train_set.x) if pools_once else train_set.x
     val_x = pool_all(val_set.x) if pools_once else val_set.x
@@ -875,6 +976,8 @@ def fit_head(
         len(kept),
         settings.pooling,
         settings.attention_hidden,
+        settings.conv_channels,
+        settings.conv_kernel,
     )
     set_head_weights(shipped, kept, bias)
     length = min(len(h["loss"]) for h in histories)
@@ -891,7 +994,9 @@ def set_head_weights(shipped: Any, heads: Sequence[DenseHead], unknown_bias: flo
         offsets[unknown] += unknown_bias
         shipped.get_layer(f"hidden_{index}").set_weights([head.w1, head.b1])
         shipped.get_layer(f"logits_{index}").set_weights([head.w2, offsets])
-        if head.pooling is not None:
+        if isinstance(head.pooling, ConvPooling):
+            shipped.get_layer(f"conv_{index}").set_weights([head.pooling.kernel, head.pooling.b])
+        elif head.pooling is not None:
             shipped.get_layer(f"attention_{index}").set_weights([head.pooling.w, head.pooling.b])
             shipped.get_layer(f"attention_score_{index}").set_weights([head.pooling.v[:, None]])
 
@@ -950,6 +1055,7 @@ _POOLING_WORDS = {
     "mean+max": "mean/max pooling",
     "attention": "attention (each head's) and max pooling",
     "attention+mean": "attention (each head's), mean and max pooling",
+    "conv": "mean/max pooling beside a temporal convolution's (each head's) mean/max",
 }
 
 
