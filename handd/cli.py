@@ -32,6 +32,19 @@ LEVER_NAMES = (
     "prototypes-verifier-2",
     "verifier-others",
     "verifier-others-5",
+    "verify-all",
+    "verify-all-5",
+    "verify-unenrolled",
+    "verify-unenrolled-5",
+    "hard-negatives",
+    "hard-negatives-verify-all",
+    "hard-negatives-verify-all-5",
+    "hard-negatives-unenrolled",
+    "hard-negatives-unenrolled-5",
+    "hard-negatives-unenrolled-20",
+    "loo-1",
+    "loo-0.5",
+    "loo-floor",
 )
 """`handd eval enroll --lever` names: `handd.learn.enroll_eval.LEVERS` (not imported here: a test keeps
 the two alike)."""

@@ -83,3 +83,32 @@ def test_validation_folds_test_each_half_against_a_bank_of_the_other() -> None:
 
 def test_the_cli_offers_every_lever() -> None:
     assert tuple(LEVERS) == LEVER_NAMES
+
+
+def test_the_synthetic_near_words_join_a_bank_as_unknowns_of_no_speaker(tmp_path: Path) -> None:
+    from handd.learn.enroll_eval import _synthetic_options, synthetic_clips, with_negatives
+
+    for engine, label, name in (
+        ("espeak", "unknown", "for__en-us-m1-50-150.wav"),  # a near-homophone of "four"
+        ("piper", "unknown", "often__1.0-0.6.wav"),
+        ("espeak", "unknown", "coffee__en-gb-f2-40-170.wav"),  # an everyday word: not a near-word
+        ("espeak", "four", "four__en-us-m1-50-150.wav"),  # a command: never a negative
+    ):
+        (tmp_path / engine / label).mkdir(parents=True, exist_ok=True)
+        (tmp_path / engine / label / name).write_bytes(b"")
+    clips = synthetic_clips(tmp_path)
+    assert [(c.word, c.label, c.source) for c in clips] == [
+        ("for", "unknown", "synth-espeak"),
+        ("often", "unknown", "synth-piper"),
+    ]
+    assert len({c.speaker for c in clips}) == 2
+    bank = table({"v": {"two": 5, "unknown": 10}})
+    bank.voices["ge2e"] = RNG.normal(size=(15, 8)).astype(np.float32)
+    extra = Table(clips, bank.scores[:2], bank.embeddings[:2], {})
+    both = with_negatives(bank, extra)
+    assert len(both.clips) == 17 and list(both.labels()[-2:]) == [LABELS.index("unknown")] * 2
+    assert both.voices["ge2e"] is bank.voices["ge2e"]  # the real speakers' voices only
+    options, added = _synthetic_options(LEVERS["hard-negatives"], extra)
+    assert added is extra and options == {}
+    options, added = _synthetic_options(LEVERS["hard-negatives-unenrolled"], extra)
+    assert added is None and len(options["hard_negatives"]) == 2 and options["verify_all"]

@@ -305,3 +305,93 @@ def test_the_banks_windows_of_a_word_keep_its_verifier_from_turning_away_other_w
     with_bank = fit(takes, **options)  # type: ignore[arg-type]
     assert accepted(with_bank) >= 0.95
     assert accepted(takes_only) <= accepted(with_bank) - 0.1
+
+
+def near(word: str, n: int, voice: np.ndarray, p: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+    """Another word that sounds like ``word`` ("forward" as "four"): near it in the embedding, and the
+    general model takes it for ``word`` at ``p``, over the threshold."""
+    away = WORDS["unknown"] * 1.2
+    embeddings = (WORDS[word] + away + voice + RNG.normal(scale=0.3, size=(n, DIM))).astype(np.float32)
+    return embeddings, unsure(word, n, p)
+
+
+def accepted_as(word: str, enrollment: Enrollment, scores: np.ndarray, embeddings: np.ndarray) -> float:
+    adapted = enrollment.adapt_many(scores, embeddings)
+    return float(np.mean((adapted.argmax(1) == LABELS.index(word)) & (adapted.max(1) >= 0.7)))
+
+
+def test_a_word_without_takes_gets_a_verifier_from_the_bank_that_turns_away_its_near_words() -> None:
+    rows = [(w, RNG.normal(size=DIM) * 0.8) for w in LABELS for _ in range(6)]  # 6 voices a word
+    planted = [near("four", 4, RNG.normal(size=DIM) * 0.8) for _ in range(4)]  # validation speakers'
+    negatives = Negatives(
+        np.concatenate([embed(w, voice, 4) for w, voice in rows] + [e for e, _ in planted]),
+        np.concatenate(
+            [unsure(w, 4, 0.9 if w != "unknown" else 0.6) for w, _ in rows] + [p for _, p in planted]
+        ),
+        None,
+        np.concatenate(
+            [np.repeat([LABELS.index(w) for w, _ in rows], 4), np.full(16, LABELS.index("unknown"))]
+        ),
+    )
+    takes = {w: list(embed(w, WEARER, 5)) for w in ("two", "three")}  # "four" has no takes
+    options = dict(
+        labels=LABELS,
+        model_sha256="f" * 64,
+        take_scores={w: list(unsure(w, 5)) for w in takes},
+        other_speech=list(embed("unknown", WEARER, 4)),
+        other_scores=list(unsure("unknown", 4, 0.6)),
+        bank=negatives,
+    )
+    plain = fit(takes, **options)  # type: ignore[arg-type]
+    every = fit(takes, verify_all=True, verify_few=False, **options)  # type: ignore[arg-type]
+    assert not plain.bank_heads and set(every.bank_heads) == {"zero", "one", "four", "five", "on", "off"}
+    theirs, their_scores = near("four", 40, RNG.normal(size=DIM) * 0.8)  # a new voice's near-word
+    assert accepted_as("four", plain, their_scores, theirs) >= 0.9  # the general model's mistake stays
+    assert accepted_as("four", every, their_scores, theirs) <= 0.1
+    fours = negatives.labels == LABELS.index("four")  # the bank's "four" stays a command
+    assert accepted_as("four", every, negatives.scores[fours], negatives.embeddings[fours]) >= 0.95
+    # and so does the wearer's, though the wearer's own free speech is among the head's negatives (how
+    # well it keeps a new voice's "four" is `handd eval enroll`'s "others' commands accepted")
+    assert accepted_as("four", every, unsure("four", 40, 0.9), embed("four", WEARER, 40)) >= 0.9
+    again = Enrollment.from_payload(every.to_payload())
+    assert set(again.bank_heads) == set(every.bank_heads)
+    assert np.allclose(
+        again.adapt_many(their_scores, theirs), every.adapt_many(their_scores, theirs), atol=1e-4
+    )
+    payload = every.to_payload()
+    payload["bank_heads"]["four"] = payload["bank_heads"]["four"][:-1]
+    with pytest.raises(EnrollmentError, match="verifier does not fit"):
+        Enrollment.from_payload(payload, "e.json")
+    # a word the bank holds too few windows of keeps the general model
+    thin = fit(takes, verify_all=True, **{**options, "bank": bank(n_per_word=5)})  # type: ignore[arg-type]
+    assert not thin.bank_heads
+
+
+def test_the_leave_one_out_bar_sits_below_the_takes_held_out_log_odds() -> None:
+    from handd.listen.enrollment import _fit_head
+
+    rng = np.random.default_rng(3)
+    x = (rng.normal(size=(300, 24)) / 5).astype(np.float32)
+    positive = np.arange(300) < 5
+    x[:5] += 0.3
+    weight = np.where(positive, 50.0, 1.0)
+    _head, held = _fit_head(x, positive, 1.0, weight, loo=5)
+    for i in range(5):  # the one-step estimate agrees with a refit without the take
+        rest = np.arange(300) != i
+        refit, _ = _fit_head(x[rest], positive[rest], 1.0, weight[rest])
+        assert abs(float(x[i] @ refit[:-1] + refit[-1]) - held[i]) < 0.15
+    enrollment = wearer_enrollment(loo_margin=1.0, loo_max=2.0)
+    bars = enrollment.info["calibration"]["verifier_bars"]
+    assert set(bars) == {"two", "three"} and all(bar <= 2.0 for bar in bars.values())
+    assert all(enrollment.words[w].bar == bars[w] for w in bars)
+    again = Enrollment.from_payload(enrollment.to_payload())
+    assert all(again.words[w].bar == bars[w] for w in bars)
+    # a bar over every log-odds turns the word away: the bar is what the demotion uses
+    strict = Enrollment.from_payload(
+        {
+            **enrollment.to_payload(),
+            "words": {w: {**e, "bar": 99.0} for w, e in enrollment.to_payload()["words"].items()},
+        }
+    )
+    assert accepted_as("two", enrollment, unsure("two", 20), embed("two", WEARER, 20)) >= 0.9
+    assert accepted_as("two", strict, unsure("two", 20), embed("two", WEARER, 20)) == 0.0

@@ -46,6 +46,9 @@ UNKNOWN = LABELS.index("unknown")
 THRESHOLD = 0.7
 KS = (1, 2, 3, 4, 5)
 SHIPPED = "shipped"
+SYNTHETIC = "synthetic_negatives"
+"""A lever key, no `enrollment.fit` option: ``bank`` adds the synthetic near-words (`synthetic_clips`) to
+the bank as unknown windows; ``heads`` gives them to the verifiers of words without takes only."""
 OFF = {"verifier": None, "verifier_others": 0.0, "max_false": None, "gate": None, "demote_near_other": False}
 RISE = {**OFF, "boost": 20.0, "max_false": 0.01}  # the default until the verifier: boost 20, unknown risen
 LEVERS: dict[str, dict[str, Any]] = {
@@ -66,8 +69,33 @@ LEVERS: dict[str, dict[str, Any]] = {
     "prototypes-verifier-2": {**OFF, "boost": 10.0, "verifier": 2.0},
     "verifier-others": {**OFF, "boost": 10.0, "verifier": 0.0, "verifier_others": 1.0},  # the default
     "verifier-others-5": {**OFF, "boost": 10.0, "verifier": 0.0, "verifier_others": 5.0},
+    # session 9 (issue 15's unknown accepted): a head for every word, synthetic near-words, per-word bars
+    "verify-all": {"verify_all": True},  # a head for each word with < 3 takes, from the bank's windows
+    "verify-all-5": {"verify_all": True, "bank_weight": 5.0},
+    "verify-unenrolled": {"verify_all": True, "verify_few": False},  # only words without takes
+    "verify-unenrolled-5": {"verify_all": True, "verify_few": False, "bank_weight": 5.0},
+    "hard-negatives": {SYNTHETIC: "bank"},  # the bank + synthetic near-words as unknowns
+    "hard-negatives-verify-all": {SYNTHETIC: "bank", "verify_all": True},
+    "hard-negatives-verify-all-5": {SYNTHETIC: "bank", "verify_all": True, "bank_weight": 5.0},
+    "hard-negatives-unenrolled": {SYNTHETIC: "heads", "verify_all": True, "verify_few": False},
+    "hard-negatives-unenrolled-5": {
+        SYNTHETIC: "heads",
+        "verify_all": True,
+        "verify_few": False,
+        "bank_weight": 5.0,
+    },
+    "hard-negatives-unenrolled-20": {
+        SYNTHETIC: "heads",
+        "verify_all": True,
+        "verify_few": False,
+        "bank_weight": 20.0,
+    },
+    "loo-1": {"loo_margin": 1.0, "loo_max": 2.0},  # each word's bar 1 below its takes' leave-one-out
+    "loo-0.5": {"loo_margin": 0.5, "loo_max": 1.0},
+    "loo-floor": {"loo_margin": 1.0, "loo_max": 0.0},  # only ever lowers the bar
 }
-"""`enrollment.fit` options measured against each other (``handd eval enroll --lever NAME``)."""
+"""`enrollment.fit` options measured against each other (``handd eval enroll --lever NAME``; `SYNTHETIC`
+is a key of its own)."""
 
 
 @dataclass
@@ -105,16 +133,18 @@ def validation_folds(
     lever: str = SHIPPED,
     encoders: Sequence[str] | None = None,
     free_clips: int = 6,
+    extra: Table | None = None,
 ) -> list[dict[str, Any]]:
     """The protocol on the validation speakers, where levers are chosen: each half of them enrols and is
-    tested against a bank of the other half, so no figure counts a window the calibration (or a verifier)
-    was fitted on."""
+    tested against a bank of the other half (plus ``extra``, windows of no speaker: synthetic
+    near-words), so no figure counts a window the calibration (or a verifier) was fitted on."""
     folds = np.array([speaker_fold(s) for s in val.speakers()])
     rows: list[dict[str, Any]] = []
     for fold in (0, 1):
+        other = val.subset(folds != fold)
         rows += protocol(
             val.subset(folds == fold),
-            val.subset(folds != fold),
+            other if extra is None else with_negatives(other, extra),
             reps=reps,
             options=options,
             lever=lever,
@@ -192,6 +222,49 @@ def build_table(
     return Table(list(clips), scores, embeddings, voices)
 
 
+def synthetic_clips(synth_dir: Path, words: Sequence[str] | None = None) -> list[Clip]:
+    """The cached synthetic clips of unknown words (``<synth_dir>/<engine>/unknown/<word>__<voice>.wav``,
+    `handd.learn.synth`'s layout) whose word is one of ``words`` (default: its near-homophones of the
+    commands), each voice a speaker of its own: hard negatives for a bank."""
+    from handd.learn.synth import NEAR_HOMOPHONES, _safe
+
+    wanted = {_safe(w) for w in (words if words is not None else NEAR_HOMOPHONES)}
+    clips = []
+    for path in sorted(synth_dir.glob("*/unknown/*.wav")):
+        word, _, voice = path.stem.partition("__")
+        if word in wanted:
+            engine = path.parent.parent.name
+            clips.append(Clip(path, "unknown", word, f"synth-{engine}", f"synth-{engine}:{voice}"))
+    return clips
+
+
+def with_negatives(bank: Table, extra: Table) -> Table:
+    """The bank with ``extra``'s windows added; its voices stay those of the real speakers (a bank's
+    voices may be a subset of its windows: `_bank_without`)."""
+    return Table(
+        [*bank.clips, *extra.clips],
+        np.concatenate([bank.scores, extra.scores]),
+        np.concatenate([bank.embeddings, extra.embeddings]),
+        dict(bank.voices),
+    )
+
+
+def _synthetic_options(
+    options: Mapping[str, Any] | None, synthetic: Table | None
+) -> tuple[dict[str, Any], Table | None]:
+    """A lever's `enrollment.fit` options and the windows its bank gains (`SYNTHETIC`)."""
+    options = dict(options or {})
+    where = options.pop(SYNTHETIC, None)
+    if where is None or synthetic is None:
+        return options, None
+    if where == "heads":
+        options["hard_negatives"] = Negatives(
+            synthetic.embeddings, synthetic.scores, None, synthetic.labels()
+        )
+        return options, None
+    return options, synthetic
+
+
 def write_bank(model: Classifier, table: Table, out: Path | None = None) -> Path:
     """The calibration bank beside the model (float16: about 2 kB a clip)."""
     path = out or bank_path(model.model_path)
@@ -210,6 +283,7 @@ def write_bank(model: Classifier, table: Table, out: Path | None = None) -> Path
         scores=table.scores.astype(np.float16),
         labels=table.labels().astype(np.int8),
         clips=np.array(len(table.clips)),
+        synthetic=np.array(sum(1 for clip in table.clips if clip.source.startswith("synth-"))),
         **extra,
     )
     temp.replace(path)
@@ -340,6 +414,8 @@ def _one(
     unk_owner_only = unk_after & owner_pass[unknown_idx]
     others_accepted = _decide(enrollment.adapt_many(p[others_cmd], e[others_cmd]), threshold) != UNKNOWN
     mine_rest = np.setdiff1d(np.flatnonzero(~others), [*enrol, *free])
+    unenrolled = np.flatnonzero(~others & (labels != UNKNOWN) & ~np.isin(labels, words))
+    unenrolled_after = _decide(enrollment.adapt_many(p[unenrolled], e[unenrolled]), threshold)
     return {
         "speaker": speaker,
         "source": test.clips[held[0]].source,
@@ -361,6 +437,13 @@ def _one(
         if others_accepted.any()
         else float("nan"),
         "voice_eer": eer(match[mine_rest], match[others]),
+        "unenrolled": len(unenrolled),  # the owner's commands of words too few takes to enrol
+        "unenrolled_before": float(np.mean(_decide(p[unenrolled], threshold) == labels[unenrolled]))
+        if len(unenrolled)
+        else None,
+        "unenrolled_after": float(np.mean(unenrolled_after == labels[unenrolled]))
+        if len(unenrolled)
+        else None,
         "voice_threshold": voice.threshold,
         "fit_s": enrollment.info.get("fit_s", 0.0),
     }
@@ -391,7 +474,7 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
             return float(np.average([m[key] for m in members], weights=weights))
 
         def mean(key: str, members: list[dict[str, Any]] = members) -> float:
-            values = [m[key] for m in members if m[key] == m[key]]
+            values = [m[key] for m in members if m.get(key) is not None and m[key] == m[key]]
             return float(np.mean(values)) if values else float("nan")
 
         per_speaker: dict[str, list[tuple[float, float]]] = defaultdict(list)
@@ -418,6 +501,8 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "speakers_improvable": len(improvable),
             "speakers_worse": sum(1 for s, (b, a) in means.items() if a < b),
             "fit_s": mean("fit_s"),
+            "unenrolled_before": mean("unenrolled_before"),
+            "unenrolled_after": mean("unenrolled_after"),
         }
     return out
 
@@ -543,20 +628,39 @@ def main(
         print(f"handd eval enroll: {error}", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
+    synthetic = None
+    if any(LEVERS[lever].get(SYNTHETIC) for lever in (SHIPPED, *levers)):
+        clips = synthetic_clips((cache or Path("cache")) / "synth")
+        if not clips:
+            print(f"handd eval enroll: no synthetic near-words under {cache}/synth", file=sys.stderr)
+            return 2
+        synthetic = build_table(model, clips, cache, ())
     if split == "val":  # choosing levers: halves of the validation speakers against each other
         test = build_table(model, data.select("val"), cache, encoders)
 
         def run(options: Mapping[str, Any] | None, lever: str, voice: Sequence[str] | None) -> Any:
-            return validation_folds(test, reps, options, lever, voice, free_clips)
+            options, extra = _synthetic_options(options, synthetic)
+            return validation_folds(test, reps, options, lever, voice, free_clips, extra)
     else:
         test = build_table(model, data.select("test"), cache, encoders)
         bank = build_table(model, data.select("val"), cache, encoders, voice_clips=bank_voices)
+        if LEVERS[SHIPPED].get(SYNTHETIC) == "bank" and synthetic is not None:
+            bank = with_negatives(bank, synthetic)  # the shipped bank holds them too
         if bank_out is not None:
             print(f"bank: {write_bank(model, bank, bank_out)}", file=sys.stderr)
 
         def run(options: Mapping[str, Any] | None, lever: str, voice: Sequence[str] | None) -> Any:
+            options, extra = _synthetic_options(options, synthetic)
+            if LEVERS[SHIPPED].get(SYNTHETIC) == "bank":
+                extra = None  # already in the bank
             return protocol(
-                test, bank, reps=reps, options=options, lever=lever, encoders=voice, free_clips=free_clips
+                test,
+                bank if extra is None else with_negatives(bank, extra),
+                reps=reps,
+                options=options,
+                lever=lever,
+                encoders=voice,
+                free_clips=free_clips,
             )
 
     rows = run(None, SHIPPED, None)

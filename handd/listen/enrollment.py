@@ -63,6 +63,9 @@ VERIFIER_OTHERS = 1.0
 and a wearer whose held-out take differs from the few enrolled ones is not turned away (docs/ENROLL.md)."""
 VERIFIER_ITERATIONS = 12
 VERIFIER_MIN_TAKES = 3
+VERIFIER_MIN_BANK = 20
+"""With ``verify_all``, a word with fewer than `VERIFIER_MIN_TAKES` takes gets a verifier from the bank's
+windows of it (other speakers saying it) only when the bank holds at least this many."""
 """A word gets a verifier only with this many takes (the guided flow's minimum): one or two takes make a
 head that turns away the wearer's own word (measured: docs/ENROLL.md)."""
 VOICE_FALSE_ACCEPT = 0.05
@@ -128,6 +131,9 @@ class WordModel:
     head: FloatArray | None = None
     """The word's verifier (the ``verifier`` lever): logistic weights on `_head_features` and a bias; its
     log-odds say how much a window looks like the wearer's take of this word rather than anything else."""
+    bar: float | None = None
+    """The log-odds below which this word is demoted, where set per word (``loo_margin``: from the takes'
+    leave-one-out log-odds); None: the enrollment's ``verifier``."""
 
 
 @dataclass(frozen=True)
@@ -158,6 +164,9 @@ class Enrollment:
     verifier: float | None = None
     """An enrolled word is demoted by ``demote`` per unit of its verifier's log-odds below this (None:
     off; a word without a head, fewer than `VERIFIER_MIN_TAKES` takes, is not)."""
+    bank_heads: Mapping[str, FloatArray] = field(default_factory=dict)
+    """Verifiers of the words without one of their own (no takes or too few: ``verify_all``), fitted on
+    the bank's windows of the word against everything else; applied like the enrolled words' heads."""
 
     def adapt(self, scores: npt.NDArray[Any], embedding: npt.NDArray[Any]) -> FloatArray:
         """Adapted probabilities (in `labels` order) for one window."""
@@ -176,9 +185,14 @@ class Enrollment:
             features = _head_features(z, scores)
             for word, model in self.words.items():
                 if model.head is not None:
+                    bar = self.verifier if model.bar is None else model.bar
                     lifts[word] = lifts[word] - self.demote * np.maximum(
-                        0.0, self.verifier - _head_logodds(features, model.head)
+                        0.0, bar - _head_logodds(features, model.head)
                     )
+            for word, head in self.bank_heads.items():
+                lifts[word] = lifts.get(word, 0.0) - self.demote * np.maximum(
+                    0.0, self.verifier - _head_logodds(features, head)
+                )
         return _apply(scores, lifts, self.labels, self.unknown_offset)
 
     def _levers(self) -> _Levers:
@@ -223,6 +237,9 @@ class Enrollment:
             "demote": self.demote,
             "unknown_offset": self.unknown_offset,
             "verifier": self.verifier,
+            **(
+                {"bank_heads": {w: _floats(h) for w, h in self.bank_heads.items()}} if self.bank_heads else {}
+            ),
             "own_other": None if self.own_other is None else [_floats(row) for row in self.own_other],
             "center": _floats(self.center),
             "words": {
@@ -230,6 +247,7 @@ class Enrollment:
                     "tau": model.tau,
                     "takes": [_floats(row) for row in model.takes],
                     **({} if model.head is None else {"head": _floats(model.head)}),
+                    **({} if model.bar is None else {"bar": model.bar}),
                 }
                 for word, model in self.words.items()
             },
@@ -265,7 +283,10 @@ class Enrollment:
                     head = np.asarray(entry["head"], np.float32)
                     if head.shape != (center.shape[0] + len(labels) + 1,):
                         raise EnrollmentError(path, f"word {word!r}: verifier does not fit the embedding")
-                words[word] = WordModel(_normalize(takes), float(entry["tau"]), head)
+                bar = entry.get("bar")
+                words[word] = WordModel(
+                    _normalize(takes), float(entry["tau"]), head, None if bar is None else float(bar)
+                )
             voice = None
             if payload.get("voice") is not None:
                 entry = payload["voice"]
@@ -280,9 +301,20 @@ class Enrollment:
             if payload.get("own_other") is not None:
                 own_other = np.asarray(payload["own_other"], np.float32).reshape(-1, center.shape[0])
                 own_other = _normalize(own_other)
+            bank_heads = {}
+            for word, values in dict(payload.get("bank_heads") or {}).items():
+                if word not in labels or word == "unknown":
+                    raise EnrollmentError(path, f"verifier {word!r} is not one of the model's commands")
+                head = np.asarray(values, np.float32)
+                if head.shape != (center.shape[0] + len(labels) + 1,):
+                    raise EnrollmentError(path, f"word {word!r}: verifier does not fit the embedding")
+                bank_heads[word] = head
             gate = payload.get("gate")
             verifier = payload.get("verifier")
+            if bank_heads and verifier is None:
+                raise EnrollmentError(path, "bank verifiers without a verifier threshold")
             return cls(
+                bank_heads=bank_heads,
                 verifier=None if verifier is None else float(verifier),
                 gate=None if gate is None else float(gate),
                 demote=float(payload.get("demote", DEMOTE)),
@@ -340,10 +372,18 @@ def _head_logodds(features: FloatArray, head: FloatArray) -> npt.NDArray[np.floa
 
 
 def _fit_head(
-    features: FloatArray, positive: npt.NDArray[np.bool_], l2: float, weight: npt.NDArray[np.float64]
-) -> FloatArray:
+    features: FloatArray,
+    positive: npt.NDArray[np.bool_],
+    l2: float,
+    weight: npt.NDArray[np.float64],
+    loo: int = 0,
+) -> tuple[FloatArray, npt.NDArray[np.float64]]:
     """Weighted L2 logistic regression by Newton's method (a few iterations of a (d+1)-square solve):
-    the takes (weighted) against the negatives. numpy only; about 0.1-0.3 s a word for d = 777."""
+    the takes (weighted) against the negatives. numpy only; about 0.1-0.3 s a word for d = 777.
+
+    Also the leave-one-out log-odds of the first ``loo`` rows: one Newton step from the fit without the
+    row, by Sherman-Morrison on the fit's Hessian (eta_-i = eta_i + c_i (s_i - y_i) q_i / (1 - a_i q_i),
+    q_i = x_i' H^-1 x_i, a_i = c_i s_i (1 - s_i)): what a new take like it would score, without refitting."""
     x = np.hstack([features.astype(np.float64), np.ones((len(features), 1))])
     y = positive.astype(np.float64)
     penalty = np.full(x.shape[1], l2)
@@ -359,7 +399,17 @@ def _fit_head(
         if float(np.abs(step).max()) < 1e-4:
             break
     head: FloatArray = theta.astype(np.float32)
-    return head
+    held = np.zeros(0)
+    if loo:
+        eta = x[:loo] @ theta
+        s = 1.0 / (1.0 + np.exp(-np.clip(eta, -30.0, 30.0)))
+        p = 1.0 / (1.0 + np.exp(-np.clip(x @ theta, -30.0, 30.0)))
+        hessian = (x * (weight * p * (1.0 - p))[:, None]).T @ x
+        hessian[np.diag_indices_from(hessian)] += penalty
+        q = np.einsum("ij,ji->i", x[:loo], np.linalg.solve(hessian, x[:loo].T))
+        a = weight[:loo] * s * (1.0 - s)
+        held = eta + weight[:loo] * (s - y[:loo]) * q / np.maximum(1.0 - a * q, 1e-9)
+    return head, held
 
 
 def _apply(
@@ -409,6 +459,12 @@ def fit(
     verifier: float | None = VERIFIER,
     verifier_l2: float = VERIFIER_L2,
     verifier_others: float = VERIFIER_OTHERS,
+    verify_all: bool = False,
+    bank_weight: float = 1.0,
+    verify_few: bool = True,
+    hard_negatives: Negatives | None = None,
+    loo_margin: float | None = None,
+    loo_max: float = 2.0,
 ) -> Enrollment:
     """An enrollment from the wearer's takes (word -> embeddings) and what calibrates it.
 
@@ -425,7 +481,13 @@ def fit(
     share of the bank's unknown windows (and the wearer's other speech) is accepted as a command;
     ``verifier`` fits each enrolled word a logistic head (its takes against every calibration negative
     that is not that word) and demotes the word in a window whose head log-odds are below it; with
-    ``verifier_others`` the bank's windows of the word join its positives at that weight each.
+    ``verifier_others`` the bank's windows of the word join its positives at that weight each. With
+    ``verify_all`` a command word without a head of its own and with at least `VERIFIER_MIN_BANK` bank
+    windows gets one from the bank: its windows there (each weighing ``bank_weight``) against every other
+    negative, plus ``hard_negatives`` if given (e.g. synthetic near-words, for these heads only); with
+    ``verify_few`` words with one or two takes too, their takes among the positives. With ``loo_margin``
+    each enrolled word's bar is ``loo_margin`` below the lowest leave-one-out log-odds of its takes (at
+    most ``loo_max``) instead of ``verifier``.
     """
     started = time.perf_counter()
     labels = tuple(labels)
@@ -516,7 +578,7 @@ def fit(
             if int(np.sum(_decide(probs, threshold, unknown) == column)) <= allowed:
                 chosen = tau
                 break
-        head = None
+        head, bar = None, None
         if verifier is not None and keep.any() and len(models[word].takes) >= VERIFIER_MIN_TAKES:
             # the word's verifier: its takes against every negative that is not this word
             takes_p = _take_probabilities(take_scores, word, len(models[word].takes), n_labels)
@@ -532,9 +594,38 @@ def fit(
             weight = np.ones(len(features))
             weight[:n_takes] = VERIFIER_POSITIVE_WEIGHT
             weight[n_takes : n_takes + len(others)] = verifier_others
-            head = _fit_head(features, positive, verifier_l2, weight)
-        models[word] = WordModel(models[word].takes, chosen, head)
+            head, held = _fit_head(features, positive, verifier_l2, weight, n_takes)
+            if loo_margin is not None:
+                bar = round(min(loo_max, float(held.min()) - loo_margin), 3)
+                calibration.setdefault("verifier_bars", {})[word] = bar
+        models[word] = WordModel(models[word].takes, chosen, head, bar)
         calibration[word] = {"tau": chosen, "negatives": int(keep.sum()), "accepted_by_model": allowed}
+
+    bank_heads: dict[str, FloatArray] = {}
+    if verify_all and verifier is not None and bank is not None:
+        hard_z, hard_p = np.zeros((0, dim), np.float32), np.zeros((0, n_labels), np.float32)
+        if hard_negatives is not None and len(hard_negatives):
+            hard_z = _normalize(hard_negatives.embeddings - center)
+            hard_p = hard_negatives.scores
+        for column, word in enumerate(labels):
+            if word == unknown_label or models.get(word, _NO_MODEL).head is not None:
+                continue
+            if word in models and not verify_few:
+                continue  # one or two takes: the lift alone (a head from them turns the wearer away)
+            others = np.flatnonzero((negatives_label == column) & bank_rows)
+            if len(others) < VERIFIER_MIN_BANK:
+                continue
+            own = models[word].takes if word in models else np.zeros((0, dim), np.float32)
+            own_p = _take_probabilities(take_scores, word, len(own), n_labels)
+            keep = np.flatnonzero(negatives_label != column)
+            features = _head_features(
+                np.concatenate([own, z[others], z[keep], hard_z]),
+                np.concatenate([own_p, negatives_p[others], negatives_p[keep], hard_p]),
+            )
+            positive = np.arange(len(features)) < len(own) + len(others)
+            weight = np.where(positive, bank_weight, 1.0)
+            bank_heads[word] = _fit_head(features, positive, verifier_l2, weight)[0]
+        calibration["bank_heads"] = sorted(bank_heads)
 
     voice = None
     if len(voice_windows):
@@ -562,7 +653,11 @@ def fit(
         unknown_offset=offset,
         demote=demote,
         verifier=verifier,
+        bank_heads=bank_heads,
     )
+
+
+_NO_MODEL = WordModel(np.zeros((0, 1), np.float32), 1.0)
 
 
 def _take_probabilities(
