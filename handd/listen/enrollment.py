@@ -63,11 +63,11 @@ VERIFIER_OTHERS = 1.0
 and a wearer whose held-out take differs from the few enrolled ones is not turned away (docs/ENROLL.md)."""
 VERIFIER_ITERATIONS = 12
 VERIFIER_MIN_TAKES = 3
+"""A word gets a verifier only with this many takes (the guided flow's minimum): one or two takes make a
+head that turns away the wearer's own word (measured: docs/ENROLL.md)."""
 VERIFIER_MIN_BANK = 20
 """With ``verify_all``, a word with fewer than `VERIFIER_MIN_TAKES` takes gets a verifier from the bank's
 windows of it (other speakers saying it) only when the bank holds at least this many."""
-"""A word gets a verifier only with this many takes (the guided flow's minimum): one or two takes make a
-head that turns away the wearer's own word (measured: docs/ENROLL.md)."""
 VOICE_FALSE_ACCEPT = 0.05
 """Owner-only's voice threshold is set where this share of the bank's other voices would pass ..."""
 OWNER_MISS = 0.02
@@ -594,7 +594,8 @@ def fit(
             weight = np.ones(len(features))
             weight[:n_takes] = VERIFIER_POSITIVE_WEIGHT
             weight[n_takes : n_takes + len(others)] = verifier_others
-            head, held = _fit_head(features, positive, verifier_l2, weight, n_takes)
+            loo = n_takes if loo_margin is not None else 0
+            head, held = _fit_head(features, positive, verifier_l2, weight, loo)
             if loo_margin is not None:
                 bar = round(min(loo_max, float(held.min()) - loo_margin), 3)
                 calibration.setdefault("verifier_bars", {})[word] = bar
