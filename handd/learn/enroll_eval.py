@@ -8,7 +8,8 @@ Protocol (issue 15), on the test speakers of the speaker-disjoint split (`data.s
 - owner recall: their other takes of the enrolled words, before (general model) and after (enrollment),
   a take counting when its word is the top label at the decision threshold;
 - unknown accepted: every test clip of another word (everyone's, the owner's free-speech clips excepted)
-  accepted as a command, before and after;
+  accepted as a command, before and after; the owner's commands of words they have too few takes of to
+  enrol (``unenrolled``), before and after: a lever that touches words without takes must keep them;
 - owner-only: the voice profile from the enrollment takes and free speech, its threshold set on the bank
   (`enrollment.VOICE_FALSE_ACCEPT`); other test speakers' command clips accepted with and without it, and
   the owner's recall with it; the voice-match equal error rate (owner's held-out clips against every other
@@ -524,8 +525,8 @@ def markdown(summary: dict[str, Any], qualifying: dict[int, int], title: str) ->
         "| k, voice encoder | speakers | owner recall before | after | owner-only | per speaker before "
         "| after | unknown accepted "
         "before | after | owner-only | others' commands accepted | with owner-only | rejected by voice | "
-        "voice EER | better / improvable (worse) |",
-        "|---" * 16 + "|",
+        "voice EER | better / improvable (worse) | own unenrolled commands before | after |",
+        "|---" * 18 + "|",
     ]
     for key, s in summary.items():
         cells = [
@@ -544,6 +545,8 @@ def markdown(summary: dict[str, Any], qualifying: dict[int, int], title: str) ->
             _pct(s["others_rejected_by_voice"]),
             _pct(s["voice_eer"]),
             f"{s['speakers_better']} / {s['speakers_improvable']} ({s['speakers_worse']})",
+            _pct(s.get("unenrolled_before", float("nan"))),
+            _pct(s.get("unenrolled_after", float("nan"))),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
