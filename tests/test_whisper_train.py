@@ -238,6 +238,27 @@ def _gradients_match(pooling: Any, x: np.ndarray, names: tuple[str, ...], seed: 
         np.testing.assert_allclose(grad, numeric, atol=1e-6, err_msg=name)
 
 
+def _toy_accuracy(
+    train: tuple[np.ndarray, np.ndarray],
+    test: tuple[np.ndarray, np.ndarray],
+    poolings: tuple[str, ...],
+    **extra: Any,
+) -> dict[str, float]:
+    """Each pooling's test accuracy after 10 epochs of one small head on toy (n, steps, channels) data."""
+    (x, y), (test_x, test_y) = train, test
+    weights = np.ones(len(y), np.float32)
+    accuracy = {}
+    for pooling in poolings:
+        settings = train_whisper.WhisperTrainSettings(
+            epochs=10, batch_size=64, hidden=32, learning_rate=3e-3, pooling=pooling, **extra
+        )
+        train_x = train_whisper.pool_all(x) if pooling == "mean+max" else x
+        *_, (_, head, _) = train_whisper.train_dense_head(train_x, y, weights, settings, 0)
+        seen = train_whisper.pool_all(test_x) if pooling == "mean+max" else test_x
+        accuracy[pooling] = float(np.mean(np.argmax(head.logits(seen), 1) == test_y))
+    return accuracy
+
+
 def test_conv_pooling_values_and_gradients() -> None:
     """Mean+max of the steps, then the mean and max of the ReLU convolution (no padding: 5 - 3 + 1 steps,
     as a direct sum over the taps), and the gradients are the loss's."""
@@ -272,18 +293,7 @@ def test_conv_head_hears_the_order_of_the_steps() -> None:
         x[np.arange(n), where + 1] += sounds[1 - y]
         return x.astype(np.float16), y.astype(np.int64)
 
-    x, y = sequences(3000, 0)
-    test_x, test_y = sequences(600, 1)
-    weights = np.ones(len(y), np.float32)
-    accuracy = {}
-    for pooling in ("mean+max", "conv"):
-        settings = train_whisper.WhisperTrainSettings(
-            epochs=10, batch_size=64, hidden=32, learning_rate=3e-3, pooling=pooling, conv_channels=8
-        )
-        train_x = train_whisper.pool_all(x) if pooling == "mean+max" else x
-        *_, (_, head, _) = train_whisper.train_dense_head(train_x, y, weights, settings, 0)
-        seen = train_whisper.pool_all(test_x) if pooling == "mean+max" else test_x
-        accuracy[pooling] = float(np.mean(np.argmax(head.logits(seen), 1) == test_y))
+    accuracy = _toy_accuracy(sequences(3000, 0), sequences(600, 1), ("mean+max", "conv"), conv_channels=8)
     assert accuracy["conv"] > 0.9 and accuracy["mean+max"] < 0.7, accuracy
 
 
@@ -319,18 +329,9 @@ def test_attention_head_learns_where_the_word_is() -> None:
         x[np.arange(n), where, 5] = 2
         return x.astype(np.float16), y.astype(np.int64)
 
-    x, y = sequences(3000, 0)
-    test_x, test_y = sequences(600, 1)
-    weights = np.ones(len(y), np.float32)
-    accuracy = {}
-    for pooling in ("mean+max", "attention"):
-        settings = train_whisper.WhisperTrainSettings(
-            epochs=10, batch_size=64, hidden=32, learning_rate=3e-3, pooling=pooling, attention_hidden=8
-        )
-        train_x = train_whisper.pool_all(x) if pooling == "mean+max" else x
-        *_, (_, head, _) = train_whisper.train_dense_head(train_x, y, weights, settings, 0)
-        seen = train_whisper.pool_all(test_x) if pooling == "mean+max" else test_x
-        accuracy[pooling] = float(np.mean(np.argmax(head.logits(seen), 1) == test_y))
+    accuracy = _toy_accuracy(
+        sequences(3000, 0), sequences(600, 1), ("mean+max", "attention"), attention_hidden=8
+    )
     assert accuracy["attention"] > 0.9 and accuracy["attention"] > accuracy["mean+max"] + 0.05, accuracy
 
 
