@@ -26,6 +26,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from handd.errors import ConfigError, ControlError
+from handd.ops import control
 from handd.ops.control import (
     ERROR_CODES,
     HAND_OPS,
@@ -560,6 +561,39 @@ def test_stale_socket_is_replaced_live_one_refused_file_kept(sock_dir: Path, han
         ServerThread(ControlSettings(socket_path=str(path)), hand)
     assert caught.value.code == "socket_error"
     assert path.read_text() == "not a socket"
+
+
+def test_a_daemon_too_busy_to_take_a_connection_keeps_its_socket(
+    sock_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A listener whose backlog is full (its loop stalled under load) is a live daemon, not a dead one's
+    file: `check_socket_free` refuses to take it over (it did, on a loaded CI machine, and left the first
+    daemon running with nobody able to reach it). A file nobody listens on is still stale."""
+    monkeypatch.setattr(control, "SOCKET_PROBE_S", 0.2)
+    path = sock_dir / "busy.sock"
+    busy = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    busy.bind(str(path))
+    busy.listen(0)  # never accepts: the backlog fills at once
+    waiting = []
+    try:
+        while True:  # fill the backlog until a connection would have to wait
+            client = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            client.setblocking(False)
+            waiting.append(client)
+            try:
+                client.connect(str(path))
+            except BlockingIOError:
+                break
+            assert len(waiting) < 100
+        with pytest.raises(ControlError, match="queue of connections is full") as caught:
+            control.check_socket_free(path)
+        assert caught.value.code == "socket_in_use"
+        assert path.exists()
+    finally:
+        for client in waiting:
+            client.close()
+        busy.close()
+    assert control.check_socket_free(path) is False  # closed: now it is a dead daemon's file
 
 
 def test_unusable_socket_paths_are_control_errors(sock_dir: Path, hand: FakeHand) -> None:

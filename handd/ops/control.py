@@ -107,6 +107,7 @@ HISTORY_MAX = 100
 WORD_PATTERN = re.compile(r"[a-z][a-z0-9_-]{0,31}")
 ID_MAX_CHARS = 64
 MAX_SOCKET_PATH_BYTES = 107  # sun_path is 108 bytes with the terminating NUL
+SOCKET_PROBE_S = 2.0  # how long a start-up waits for a daemon already on the socket to take a connection
 
 # Linux <asm-generic/socket.h>; Python's socket module does not name it.
 SO_PEERGROUPS = getattr(socket, "SO_PEERGROUPS", 59)
@@ -437,10 +438,22 @@ def check_socket_free(path: Path) -> bool:
         raise ControlError("socket_error", f"{path} exists and is not a socket; not removing it")
     probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     try:
-        probe.settimeout(0.5)
+        probe.settimeout(SOCKET_PROBE_S)
         probe.connect(str(path))
-    except OSError:
-        return False
+    except (ConnectionRefusedError, FileNotFoundError):
+        return False  # nobody listens (or the file just went): the kernel's own answer, never a guess
+    except OSError as error:
+        # A full backlog or a daemon too busy to take the connection in time is still a daemon: taking
+        # its socket over would leave it running with nobody able to reach it, `handctl stop` included.
+        if isinstance(error, BlockingIOError):
+            reason = "busy: its queue of connections is full"
+        elif isinstance(error, TimeoutError):
+            reason = f"not answering within {SOCKET_PROBE_S:g} s"
+        else:
+            reason = error.strerror or str(error)
+        raise ControlError(
+            "socket_in_use", f"another daemon holds {path} ({reason}); not taking its socket over"
+        ) from error
     finally:
         probe.close()
     raise ControlError("socket_in_use", f"another daemon is listening on {path}")
@@ -510,10 +523,12 @@ class ControlServer:
         try:
             sock.bind(str(staging))
             os.chmod(staging, self.settings.socket_mode)
+            # Listen before the rename: at `path` the socket is never one that refuses connections,
+            # which another daemon's `check_socket_free` would take for a dead daemon's file.
+            sock.listen(16)
             os.rename(staging, path)
             info = os.stat(path)
             self._inode = (info.st_dev, info.st_ino)
-            sock.listen(16)
             sock.setblocking(False)
         except OSError as error:
             sock.close()
