@@ -184,13 +184,11 @@ def test_the_pooling_reaches_the_settings_from_the_command_line(
 
     seen: list[train_whisper.WhisperTrainSettings] = []
     monkeypatch.setattr(train_whisper, "run", lambda data, out, settings, *rest: seen.append(settings))
-    for argv, pooling in (
-        (["--pooling", "attention"], "attention"),
-        (["--pooling", "conv"], "conv"),
-        ([], "mean+max"),
-    ):
-        assert cli.main(["train", "data", "--arch", "whisper", *argv]) == 0
+    for pooling in train_whisper.POOLINGS:  # every pooling the trainer knows, named as it names it
+        assert cli.main(["train", "data", "--arch", "whisper", "--pooling", pooling]) == 0
         assert seen[-1].pooling == pooling
+    assert cli.main(["train", "data", "--arch", "whisper"]) == 0
+    assert seen[-1].pooling == "mean+max"
     with pytest.raises(SystemExit):
         cli.main(["train", "data", "--arch", "whisper", "--pooling", "lstm"])
     assert "invalid choice: 'lstm'" in capsys.readouterr().err

@@ -284,7 +284,6 @@ def write_bank(model: Classifier, table: Table, out: Path | None = None) -> Path
         scores=table.scores.astype(np.float16),
         labels=table.labels().astype(np.int8),
         clips=np.array(len(table.clips)),
-        synthetic=np.array(sum(1 for clip in table.clips if clip.source.startswith("synth-"))),
         **extra,
     )
     temp.replace(path)
@@ -633,9 +632,10 @@ def main(
     out.mkdir(parents=True, exist_ok=True)
     synthetic = None
     if any(LEVERS[lever].get(SYNTHETIC) for lever in (SHIPPED, *levers)):
-        clips = synthetic_clips((cache or Path("cache")) / "synth")
+        synth_dir = (cache or Path("cache")) / "synth"
+        clips = synthetic_clips(synth_dir)
         if not clips:
-            print(f"handd eval enroll: no synthetic near-words under {cache}/synth", file=sys.stderr)
+            print(f"handd eval enroll: no synthetic near-words under {synth_dir}", file=sys.stderr)
             return 2
         synthetic = build_table(model, clips, cache, ())
     if split == "val":  # choosing levers: halves of the validation speakers against each other
@@ -647,15 +647,11 @@ def main(
     else:
         test = build_table(model, data.select("test"), cache, encoders)
         bank = build_table(model, data.select("val"), cache, encoders, voice_clips=bank_voices)
-        if LEVERS[SHIPPED].get(SYNTHETIC) == "bank" and synthetic is not None:
-            bank = with_negatives(bank, synthetic)  # the shipped bank holds them too
         if bank_out is not None:
             print(f"bank: {write_bank(model, bank, bank_out)}", file=sys.stderr)
 
         def run(options: Mapping[str, Any] | None, lever: str, voice: Sequence[str] | None) -> Any:
             options, extra = _synthetic_options(options, synthetic)
-            if LEVERS[SHIPPED].get(SYNTHETIC) == "bank":
-                extra = None  # already in the bank
             return protocol(
                 test,
                 bank if extra is None else with_negatives(bank, extra),

@@ -609,7 +609,7 @@ def fit(
             hard_z = _normalize(hard_negatives.embeddings - center)
             hard_p = hard_negatives.scores
         for column, word in enumerate(labels):
-            if word == unknown_label or models.get(word, _NO_MODEL).head is not None:
+            if word == unknown_label or (word in models and models[word].head is not None):
                 continue
             if word in models and not verify_few:
                 continue  # one or two takes: the lift alone (a head from them turns the wearer away)
@@ -656,9 +656,6 @@ def fit(
         verifier=verifier,
         bank_heads=bank_heads,
     )
-
-
-_NO_MODEL = WordModel(np.zeros((0, 1), np.float32), 1.0)
 
 
 def _take_probabilities(
