@@ -1,8 +1,10 @@
 """The daemon: capture -> trigger -> classifier -> decision -> hand, under one asyncio TaskGroup.
 
-Start-up order: open the I2C bus and relax every channel, load and check the model, start the control socket,
-then tell systemd READY=1. Shutdown order (SIGTERM, SIGINT, end of a replay, any unhandled error, a stalled
-actuator loop): stop capture, relax every channel (deadline), close the bus, close the socket, exit.
+Start-up order: make the control socket path this daemon's (`claim_socket`, a lock held until exit), take
+the board's bus lock, open the I2C bus and relax every channel, load and check the model, start the control
+socket, then tell systemd READY=1. Shutdown order (SIGTERM, SIGINT, end of a replay, any unhandled error,
+a stalled actuator loop): stop capture, relax every channel (deadline), close the bus, close the socket,
+release the locks, exit.
 Pipeline time is audio time (`AudioClock`), so `handd replay` makes the same decisions as live operation.
 
 Safety time: in live operation (`handd run`; ``Pipeline.live``, the default) the hand's guards (slew,
@@ -28,7 +30,7 @@ from typing import Any
 
 from handd import logs
 from handd.config import DEFAULT_CONFIG, Config, load_config
-from handd.errors import ConfigError, ControlError, HanddError, ModelError
+from handd.errors import BusLockError, ConfigError, ControlError, HanddError, ModelError
 from handd.hand import i2c_node
 from handd.hand.actuator import Actuator
 from handd.hand.buslock import BusLock, lock_path
@@ -45,7 +47,7 @@ from handd.listen.speaker import SpeakerEncoder
 from handd.listen.trigger import Trigger, Window
 from handd.listen.wearer import Wearer
 from handd.ops import unit
-from handd.ops.control import ControlServer, check_socket_free
+from handd.ops.control import ControlServer, check_socket_free, socket_lock_path
 from handd.ops.notify import Notifier
 
 RELAX_DEADLINE_S = 1.0
@@ -573,24 +575,26 @@ def _run(config_path: Path | None, socket_path: Path | None, emit: logs.Emitter)
     )
     clock = AudioClock()
     path = socket_path or Path(config.control.socket_path)
-    lock: BusLock | None = None
+    held: list[BusLock] = []  # the socket's lock, then the board's; released in reverse, after the relax
     try:
-        source = open_source(config, emit)  # a bad recording fails here, before the bus is touched
-        check_socket_free(path)  # a second daemon on this socket stops here, before the bus too
-        lock = BusLock.acquire(bus_lock_path(config, path))  # and one on this board, here
-        emit({"event": "bus_locked", "lock": str(lock.path)})
-        bus = open_bus(config, clock.now, emit)
-    except HanddError as error:
-        if lock is not None:
-            lock.release()
-        emit({"event": "crash", **error.context()})
-        fatal("handd", str(error))
-        return EXIT_ERROR
-    pipeline = Pipeline(config, source, bus, emit, Notifier.from_env(), path, clock=clock)
-    try:
+        try:
+            held.append(claim_socket(path))  # a second daemon on this socket stops here, before anything
+            emit({"event": "socket_locked", "lock": str(held[-1].path)})
+            source = open_source(config, emit)  # a bad recording fails here, before the bus is touched
+            held.append(BusLock.acquire(bus_lock_path(config, path)))  # one daemon per board, here
+            emit({"event": "bus_locked", "lock": str(held[-1].path)})
+            bus = open_bus(config, clock.now, emit)
+        except HanddError as error:
+            emit({"event": "crash", **error.context()})
+            fatal("handd", str(error))
+            return EXIT_ERROR
+        pipeline = Pipeline(config, source, bus, emit, Notifier.from_env(), path, clock=clock)
         exit_code = asyncio.run(pipeline.run())
     finally:
-        lock.release()  # after the final relax: nobody else may write before it
+        # After the final relax and the socket's removal (`Pipeline.run`): nobody else may write to the
+        # board, or bind the socket, before. A killed daemon's locks go with it (the kernel drops them).
+        for lock in reversed(held):
+            lock.release()
     if pipeline.failure is not None:
         fatal("handd", pipeline.failure)
     _report_log_errors(emit)
@@ -602,6 +606,52 @@ def _report_log_errors(emit: logs.Emitter) -> None:
     if emit.log_errors:
         logs.quiet_broken_stdout()
         fatal("handd", f"{emit.log_errors} log records could not be written ({emit.last_log_error})")
+
+
+def claim_socket(path: Path) -> BusLock:
+    """Make the control socket ``path`` this daemon's until the returned lock is released (at exit).
+
+    An exclusive, non-blocking `flock` on ``<socket>.lock`` (`socket_lock_path`) comes first, then
+    `check_socket_free`: between daemons the check, the bind and the rename that follow (`ControlServer`)
+    become one step. Without the lock two daemons started at the same instant on a free path both saw it
+    free, both bound, and the later rename took the path: the other kept running with a socket nobody
+    could reach, `handctl stop` included. The lock is `BusLock`'s flock (the hand and ops layers do not
+    import each other; the daemon joins them), with the refusal in the socket's words: ``socket_in_use``,
+    naming the path and the holder's pid. The check still runs under the lock: a daemon of an older
+    version listens without it. The lock file is never removed, for the reason `BusLock.release` gives
+    (a daemon that has just opened it would lock a file nobody else sees); under systemd it goes with the
+    RuntimeDirectory when the unit stops.
+    """
+    lock_file = socket_lock_path(path)
+    try:
+        lock = BusLock.acquire(lock_file)
+    except BusLockError as error:
+        if error.held:
+            raise _socket_held(path, lock_file, error.holder_pid) from None
+        reason = error.__cause__.strerror if isinstance(error.__cause__, OSError) else str(error)
+        raise ControlError("socket_error", f"cannot lock {path} ({lock_file}): {reason}") from error
+    try:
+        check_socket_free(path)
+    except BaseException:
+        lock.release()
+        raise
+    return lock
+
+
+def _socket_held(path: Path, lock_file: Path, holder: int | None) -> ControlError:
+    """The refusal when another daemon holds the socket's lock: listening already, or still starting."""
+    whose = f"pid {holder}, lock {lock_file}" if holder else f"lock {lock_file}"
+    try:
+        check_socket_free(path)  # only looks: under another daemon's lock, nothing here is removed
+    except ControlError as error:
+        if error.code == "socket_in_use":
+            return ControlError(
+                "socket_in_use", f"another daemon is listening on {path} ({whose}); not starting a second one"
+            )
+    return ControlError(
+        "socket_in_use",
+        f"another daemon holds {path} and is starting up on it ({whose}); not starting a second one",
+    )
 
 
 def bus_lock_path(config: Config, socket_path: Path | None) -> Path:

@@ -13,8 +13,10 @@ import json
 import math
 import os
 import shutil
+import signal
 import socket
 import stat
+import subprocess
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,8 +26,11 @@ import pytest
 from control_helpers import FINGERS, POSES, Client, FakeHand, ServerThread, wait_for
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from live_helpers import Daemon, ask, error_lines, live_config
 
-from handd.errors import ConfigError, ControlError
+from handd.daemon import claim_socket
+from handd.errors import BusLockError, ConfigError, ControlError
+from handd.hand.buslock import BusLock
 from handd.ops import control
 from handd.ops.control import (
     ERROR_CODES,
@@ -36,6 +41,7 @@ from handd.ops.control import (
     Request,
     parse_request,
     peer_allowed,
+    socket_lock_path,
 )
 from handd.pubsub import Broadcast
 from handd.settings import build
@@ -603,6 +609,130 @@ def test_unusable_socket_paths_are_control_errors(sock_dir: Path, hand: FakeHand
         with pytest.raises(ControlError, match=words) as caught:
             ServerThread(ControlSettings(socket_path=str(path)), hand)
         assert caught.value.code == "socket_error"
+
+
+# ------------------------------------------------------------------------------ one daemon per socket
+# The daemon owns its socket path from before the stale check until it exits: an exclusive flock on
+# `<socket>.lock` (`daemon.claim_socket`). Before it, two daemons started at the same instant on a free path
+# both saw it free, both bound and renamed, and the later rename took the path: the other kept running with
+# a socket nobody could reach, `handctl stop` included. The tests make that race deterministic by holding
+# the lock at the point the first daemon has checked and not yet bound.
+
+
+def test_two_start_ups_racing_on_a_free_path_one_gets_it_and_its_socket_answers(
+    sock_dir: Path, hand: FakeHand
+) -> None:
+    path = sock_dir / "c.sock"
+    first = claim_socket(path)  # the first daemon: the path checked free, its socket not bound yet
+    try:
+        with pytest.raises(ControlError) as caught:
+            claim_socket(path)  # the second, at the same instant: the path is still free
+        assert caught.value.code == "socket_in_use"
+        message = str(caught.value)
+        assert f"another daemon holds {path}" in message and f"pid {os.getpid()}" in message
+        assert not path.exists()  # the loser bound nothing
+        winner = ServerThread(ControlSettings(socket_path=str(path)), hand)  # the first binds, renames
+        try:
+            assert Client(str(path)).ask({"op": "ping"})["ok"]
+            with pytest.raises(ControlError, match="another daemon is listening on") as caught:
+                claim_socket(path)
+            assert caught.value.code == "socket_in_use"
+            assert Client(str(path)).ask({"op": "stop"})["state"] == "stopped"  # the stop gets through
+        finally:
+            winner.stop()
+    finally:
+        first.release()
+    assert socket_lock_path(path).exists()  # left in place (see `claim_socket`), and free again:
+    claim_socket(path).release()
+
+
+def test_a_daemon_of_an_older_version_without_the_lock_is_still_refused(sock_dir: Path) -> None:
+    path = sock_dir / "c.sock"
+    older = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    older.bind(str(path))
+    older.listen(1)
+    try:
+        with pytest.raises(ControlError, match=f"another daemon is listening on {path}$") as caught:
+            claim_socket(path)
+        assert caught.value.code == "socket_in_use"
+        BusLock.acquire(socket_lock_path(path)).release()  # the refusal let go of the lock
+    finally:
+        older.close()
+    claim_socket(path).release()  # nobody listens: a dead daemon's file, replaced
+
+
+def test_a_socket_lock_that_cannot_be_opened_is_a_socket_error(sock_dir: Path) -> None:
+    blocker = sock_dir / "file"
+    blocker.write_text("")
+    with pytest.raises(ControlError, match="cannot lock") as caught:
+        claim_socket(blocker / "c.sock")
+    assert caught.value.code == "socket_error"
+
+
+@pytest.mark.slow
+def test_a_daemon_racing_for_a_claimed_socket_refuses_in_one_line_and_never_touches_the_hand(
+    sock_dir: Path, hand: FakeHand
+) -> None:
+    """The real `handd run` as the second daemon: this test holds the path's lock (the first daemon between
+    its check and its rename). On the old code the daemon saw a free path and took it."""
+    path = sock_dir / "c.sock"
+    held = BusLock.acquire(socket_lock_path(path))
+    try:
+        second = Daemon(live_config(sock_dir), path)
+        try:
+            second.process.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            second.stop()
+            pytest.fail(
+                f"the second daemon started on {path}, claimed by another: {second.err.text()[-500:]}"
+            )
+        second.out.join()
+        second.err.join()
+        assert second.process.returncode == 1
+        lines = error_lines(second.err.text())
+        assert len(lines) == 1 and lines[0].startswith("handd: "), lines
+        assert f"another daemon holds {path}" in lines[0] and f"pid {os.getpid()}" in lines[0]
+        events = [r["event"] for r in second.out.records()]
+        assert "crash" in events and not {"bus_locked", "dac", "ready"} & set(events), events
+        assert not (sock_dir / "simulated-i2c-1-0x41.lock").exists()  # its board's lock never even opened
+        assert not path.exists()
+        winner = ServerThread(ControlSettings(socket_path=str(path)), hand)
+        try:
+            assert Client(str(path)).ask({"op": "ping"})["ok"]
+        finally:
+            winner.stop()
+    finally:
+        held.release()
+
+
+@pytest.mark.slow
+def test_a_killed_daemons_socket_lock_goes_with_it_and_the_next_daemon_starts(sock_dir: Path) -> None:
+    path = sock_dir / "c.sock"
+    lock_file = socket_lock_path(path)
+    config = live_config(sock_dir)
+    first = Daemon(config, path)
+    try:
+        first.wait_ready()
+        with pytest.raises(BusLockError) as caught:  # held for as long as the daemon lives
+            BusLock.acquire(lock_file)
+        assert caught.value.held and caught.value.holder_pid == first.process.pid
+    finally:
+        first.kill()  # SIGKILL: no shutdown of its own
+    assert first.process.returncode == -signal.SIGKILL
+    assert path.exists() and lock_file.exists()  # what it leaves: a socket nobody listens on, the lock
+    second = Daemon(config, path)
+    try:
+        second.wait_ready()
+        assert ask(path, {"op": "ping"})["pong"] is True
+        with pytest.raises(BusLockError) as caught:
+            BusLock.acquire(lock_file)
+        assert caught.value.holder_pid == second.process.pid
+    finally:
+        assert second.stop() == 0
+    events = [r["event"] for r in second.out.records()]
+    assert events.index("socket_locked") < events.index("bus_locked") < events.index("dac")
+    assert not path.exists() and lock_file.exists()  # the socket removed at exit, the lock file kept
+    BusLock.acquire(lock_file).release()  # and let go
 
 
 def test_close_ends_open_connections(sock_dir: Path, hand: FakeHand) -> None:

@@ -422,11 +422,24 @@ def peer_allowed(peer: Peer, settings: ControlSettings, own_uid: int, own_gid: i
 # ----------------------------------------------------------------------------------------------- server
 
 
+def socket_lock_path(path: Path) -> Path:
+    """The lock file that makes ``path`` one daemon's: ``<socket>.lock`` in the same directory.
+
+    The daemon holds an exclusive `flock` on it from before `check_socket_free` until it exits
+    (`handd.daemon.claim_socket`), which makes the check, the bind and the rename one step between daemons.
+    Beside the socket, so it lives in the socket's directory (systemd's ``RuntimeDirectory``) with its
+    permissions, and two daemons on one socket always meet on the same lock.
+    """
+    return path.with_name(f"{path.name}.lock")
+
+
 def check_socket_free(path: Path) -> bool:
     """Raise `ControlError` (``socket_in_use``) if a daemon listens on ``path``, or (``socket_error``) if
     ``path`` is something other than a socket. True: nothing is there; False: a stale socket file is.
 
-    The daemon calls it before it touches the bus, so a second daemon on the same socket writes nothing.
+    The daemon calls it holding `socket_lock_path` and before it touches the bus, so a second daemon on the
+    same socket writes nothing. The lock alone is not enough: a daemon of an older version listens without
+    it, and this probe is what refuses its socket.
     """
     try:
         info = os.lstat(path)
@@ -496,7 +509,11 @@ class ControlServer:
         self.connections = 0
 
     async def start(self) -> None:
-        """Listen on ``settings.socket_path`` with ``socket_mode``; refuses a path another daemon holds."""
+        """Listen on ``settings.socket_path`` with ``socket_mode``; refuses a path another daemon holds.
+
+        The daemon starts it under the path's lock (`socket_lock_path`, taken by `handd.daemon.claim_socket`
+        and held until it exits); without it, two servers started at the same instant on a free path would
+        both bind, and the later rename would leave the other listening where nobody can reach it."""
         sock = self._bind()
         self._server = await asyncio.start_unix_server(
             self._handle, sock=sock, limit=self.settings.max_line_bytes + 1
@@ -855,4 +872,5 @@ __all__ = [
     "parse_request",
     "peer_allowed",
     "peer_of",
+    "socket_lock_path",
 ]
