@@ -148,6 +148,14 @@ def test_bus_lock_excludes_a_second_holder_and_names_the_first(folder: Path) -> 
     again.release()
 
 
+def test_a_lock_file_is_the_daemons_alone(folder: Path) -> None:
+    # A flock needs only a descriptor: a lock file the daemon's group could open would let any member hold
+    # the lock and keep the daemon from starting.
+    lock = BusLock.acquire(folder / "i2c-1-0x41.lock")
+    lock.release()
+    assert oct(lock.path.stat().st_mode & 0o777) == "0o600"
+
+
 def test_an_unusable_lock_folder_is_a_clear_error(folder: Path) -> None:
     blocker = folder / "file"
     blocker.write_text("")

@@ -56,7 +56,9 @@ class BusLock:
         """Take the lock, waiting up to ``wait_s`` for a holder to let go (never blocks longer)."""
         try:
             path.parent.mkdir(mode=0o750, parents=True, exist_ok=True)
-            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW, 0o640)
+            # 0600: a flock needs only a descriptor, so a file the daemon's group could open would let any
+            # member hold the lock and keep the daemon from starting again.
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW, 0o600)
         except OSError as error:
             raise BusLockError(
                 str(path), f"cannot open the bus lock: {error.strerror} (hardware.lock_dir)", held=False
