@@ -45,6 +45,12 @@ LEVER_NAMES = (
     "loo-1",
     "loo-0.5",
     "loo-floor",
+    "voice-bar-0.9",
+    "voice-bar-0.95",
+    "voice-bar-0.99",
+    "voice-bar-0.999",
+    "voice-bar-0.99-below-0.1",
+    "voice-bar-0.99-above-0.1",
 )
 """`handd eval enroll --lever` names: `handd.learn.enroll_eval.LEVERS` (not imported here: a test keeps
 the two alike)."""

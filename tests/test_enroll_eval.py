@@ -112,3 +112,20 @@ def test_the_synthetic_near_words_join_a_bank_as_unknowns_of_no_speaker(tmp_path
     assert added is extra and options == {}
     options, added = _synthetic_options(LEVERS["hard-negatives-unenrolled"], extra)
     assert added is None and len(options["hard_negatives"]) == 2 and options["verify_all"]
+
+
+def test_the_voice_bar_lever_at_the_threshold_changes_nothing_and_above_one_is_owner_only() -> None:
+    test = table({s: {"two": 5, "three": 5, "unknown": 8} for s in ("a", "b", "c")})
+    bank = table({"v": {"two": 6, "three": 6, "unknown": 12}, "w": {"two": 6, "unknown": 12}})
+
+    def timeless(rows: list[dict[str, object]]) -> list[dict[str, object]]:
+        return [{k: v for k, v in r.items() if k not in ("fit_s", "lever")} for r in rows]
+
+    today = protocol(test, bank, ks=(1, 3), reps=1)
+    assert timeless(protocol(test, bank, ks=(1, 3), reps=1, options={"voice_bar": 0.7})) == timeless(today)
+    closed = protocol(test, bank, ks=(1, 3), reps=1, options={"voice_bar": 1.01})
+    for row in closed:  # nothing in a voice below the owner-only threshold can reach 1.01
+        assert row["unknown_after"] == row["unknown_owner_only"]
+        assert row["others_accepted"] == row["others_accepted_owner_only"]
+    assert sum(r["others_accepted"] for r in closed) < sum(r["others_accepted"] for r in today)
+    assert all(LEVERS[name]["voice_bar"] >= 0.9 for name in LEVERS if name.startswith("voice-bar"))

@@ -395,3 +395,66 @@ def test_the_leave_one_out_bar_sits_below_the_takes_held_out_log_odds() -> None:
     )
     assert accepted_as("two", enrollment, unsure("two", 20), embed("two", WEARER, 20)) >= 0.9
     assert accepted_as("two", strict, unsure("two", 20), embed("two", WEARER, 20)) == 0.0
+
+
+def voice_barred(voice_bar: float | None, margin: float = 0.0) -> Enrollment:
+    """The wearer enrolled on "two" with a speaker-encoder voice profile and the voice-dependent bar."""
+    others = np.concatenate([voices(RNG.normal(size=DIM), 10) for _ in range(30)])
+    negatives = bank()
+    negatives = Negatives(negatives.embeddings, negatives.scores, others[: len(negatives)])
+    return fit(
+        {"two": list(embed("two", WEARER, 5))},
+        labels=LABELS,
+        model_sha256="f" * 64,
+        take_scores={"two": list(unsure("two", 5))},
+        bank=negatives,
+        voice_windows=list(voices(WEARER, 10)),
+        voice_encoder="speaker-encoder",
+        voice_bar=voice_bar,
+        voice_bar_margin=margin,
+    )
+
+
+def test_the_voice_bar_refuses_in_another_voice_the_window_it_accepts_in_the_wearers() -> None:
+    enrollment = voice_barred(0.95)
+    voice = enrollment.voice
+    assert voice is not None and enrollment.voice_bar == 0.95
+    wearer = next(m for m in (voice.match(v) for v in voices(WEARER, 20)) if m >= voice.threshold)
+    stranger = next(
+        m for m in (voice.match(v) for v in voices(RNG.normal(size=DIM), 20)) if m < voice.threshold
+    )
+    # one window: another word the general model takes for "four" (no takes of it) at 0.85
+    scores, embedding = unsure("four", 1, 0.85), embed("unknown", WEARER, 1)
+    confidence = float(enrollment.adapt_many(scores, embedding)[0, LABELS.index("four")])
+    assert 0.7 <= confidence < 0.95
+    assert confidence >= enrollment.required_confidence(wearer, 0.7) == 0.7  # the wearer: today's rule
+    assert confidence < enrollment.required_confidence(stranger, 0.7) == 0.95  # another voice: refused
+    assert enrollment.required_confidence(None, 0.7) == 0.95  # no voice match: towards no movement
+    assert enrollment.required_confidence(float("nan"), 0.7) == 0.95
+    assert enrollment.required_confidence(stranger, 0.97) == 0.97  # never below the decision threshold
+    just_below = voice.threshold - 0.05
+    assert enrollment.required_confidence(just_below, 0.7) == 0.95
+    assert voice_barred(0.95, margin=0.1).required_confidence(just_below, 0.7) == 0.7  # second threshold
+    assert voice_barred(0.95, margin=-0.1).required_confidence(voice.threshold + 0.05, 0.7) == 0.95
+
+
+def test_a_voice_bar_at_the_threshold_or_off_is_todays_decision() -> None:
+    matches = np.array([-1.0, -0.2, 0.0, 0.3, 0.9, np.nan])
+    for bar in (None, 0.7, 0.5):
+        enrollment = voice_barred(bar)
+        assert np.array_equal(enrollment.required_confidences(matches, 0.7), np.full(len(matches), 0.7))
+    no_profile = fit(
+        {"two": list(embed("two", WEARER, 5))}, labels=LABELS, model_sha256="f" * 64, voice_bar=0.99
+    )
+    assert no_profile.voice is None and no_profile.voice_bar is None  # nothing to tell voices apart with
+
+
+def test_the_voice_bar_round_trips_and_is_refused_without_a_voice_profile() -> None:
+    enrollment = voice_barred(0.99, margin=0.05)
+    again = Enrollment.from_payload(enrollment.to_payload())
+    assert (again.voice_bar, again.voice_bar_margin) == (0.99, 0.05)
+    assert Enrollment.from_payload(voice_barred(None).to_payload()).voice_bar is None
+    payload = enrollment.to_payload()
+    payload["voice"] = None
+    with pytest.raises(EnrollmentError, match="voice-dependent bar without a voice profile"):
+        Enrollment.from_payload(payload, "e.json")

@@ -94,6 +94,14 @@ LEVERS: dict[str, dict[str, Any]] = {
     "loo-1": {"loo_margin": 1.0, "loo_max": 2.0},  # each word's bar 1 below its takes' leave-one-out
     "loo-0.5": {"loo_margin": 0.5, "loo_max": 1.0},
     "loo-floor": {"loo_margin": 1.0, "loo_max": 0.0},  # only ever lowers the bar
+    # session 10: a voice-dependent bar (a soft owner-only, for owner-only off): a window whose voice match
+    # is below the owner-only threshold (minus a margin) needs this confidence to move the hand
+    "voice-bar-0.9": {"voice_bar": 0.9},
+    "voice-bar-0.95": {"voice_bar": 0.95},
+    "voice-bar-0.99": {"voice_bar": 0.99},
+    "voice-bar-0.999": {"voice_bar": 0.999},
+    "voice-bar-0.99-below-0.1": {"voice_bar": 0.99, "voice_bar_margin": 0.1},  # from 0.1 below it
+    "voice-bar-0.99-above-0.1": {"voice_bar": 0.99, "voice_bar_margin": -0.1},  # from 0.1 above it
 }
 """`enrollment.fit` options measured against each other (``handd eval enroll --lever NAME``; `SYNTHETIC`
 is a key of its own)."""
@@ -290,7 +298,10 @@ def write_bank(model: Classifier, table: Table, out: Path | None = None) -> Path
     return path
 
 
-def _decide(probs: npt.NDArray[Any], threshold: float = THRESHOLD) -> npt.NDArray[np.int64]:
+def _decide(
+    probs: npt.NDArray[Any], threshold: float | npt.NDArray[Any] = THRESHOLD
+) -> npt.NDArray[np.int64]:
+    """Each window's decision: its top label where that reaches ``threshold`` (one, or one per window)."""
     top = np.argmax(probs, axis=1)
     confident = probs[np.arange(len(top)), top] >= threshold
     return np.where(confident, top, UNKNOWN).astype(np.int64)
@@ -402,20 +413,24 @@ def _one(
     unknown_idx = np.setdiff1d(np.flatnonzero(labels == UNKNOWN), free)
     others = speakers != speaker
     others_cmd = np.flatnonzero(others & (labels != UNKNOWN))
-    before_held = _decide(p[held_idx], threshold) == labels[held_idx]
-    after_p = enrollment.adapt_many(p[held_idx], e[held_idx])
-    after_held = _decide(after_p, threshold) == labels[held_idx]
-    unk_before = _decide(p[unknown_idx], threshold) != UNKNOWN
-    unk_after = _decide(enrollment.adapt_many(p[unknown_idx], e[unknown_idx]), threshold) != UNKNOWN
     assert enrollment.voice is not None
     voice = enrollment.voice
     match = np.array([voice.match(v) for v in voices])
     owner_pass = match >= voice.threshold
+    need = enrollment.required_confidences(match, threshold)  # the voice-dependent bar, where it is on
+    before_held = _decide(p[held_idx], threshold) == labels[held_idx]
+    after_p = enrollment.adapt_many(p[held_idx], e[held_idx])
+    after_held = _decide(after_p, need[held_idx]) == labels[held_idx]
+    unk_before = _decide(p[unknown_idx], threshold) != UNKNOWN
+    unk_adapted = enrollment.adapt_many(p[unknown_idx], e[unknown_idx])
+    unk_after = _decide(unk_adapted, need[unknown_idx]) != UNKNOWN
+    unk_own = speakers[unknown_idx] == speaker
     unk_owner_only = unk_after & owner_pass[unknown_idx]
-    others_accepted = _decide(enrollment.adapt_many(p[others_cmd], e[others_cmd]), threshold) != UNKNOWN
+    others_p = enrollment.adapt_many(p[others_cmd], e[others_cmd])
+    others_accepted = _decide(others_p, need[others_cmd]) != UNKNOWN
     mine_rest = np.setdiff1d(np.flatnonzero(~others), [*enrol, *free])
     unenrolled = np.flatnonzero(~others & (labels != UNKNOWN) & ~np.isin(labels, words))
-    unenrolled_after = _decide(enrollment.adapt_many(p[unenrolled], e[unenrolled]), threshold)
+    unenrolled_after = _decide(enrollment.adapt_many(p[unenrolled], e[unenrolled]), need[unenrolled])
     return {
         "speaker": speaker,
         "source": test.clips[held[0]].source,
@@ -430,6 +445,8 @@ def _one(
         "unknown_before": float(unk_before.mean()),
         "unknown_after": float(unk_after.mean()),
         "unknown_owner_only": float(unk_owner_only.mean()),
+        "unknown_own_after": float(unk_after[unk_own].mean()) if unk_own.any() else None,
+        "unknown_others_after": float(unk_after[~unk_own].mean()) if (~unk_own).any() else None,
         "others_commands": len(others_cmd),
         "others_accepted": float(others_accepted.mean()),
         "others_accepted_owner_only": float((others_accepted & owner_pass[others_cmd]).mean()),
@@ -493,6 +510,8 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "unknown_before": mean("unknown_before"),
             "unknown_after": mean("unknown_after"),
             "unknown_owner_only": mean("unknown_owner_only"),
+            "unknown_own_after": mean("unknown_own_after"),
+            "unknown_others_after": mean("unknown_others_after"),
             "others_accepted": mean("others_accepted"),
             "others_accepted_owner_only": mean("others_accepted_owner_only"),
             "others_rejected_by_voice": mean("others_rejected_by_voice"),
