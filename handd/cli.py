@@ -45,6 +45,7 @@ LEVER_NAMES = (
     "loo-1",
     "loo-0.5",
     "loo-floor",
+    "voice-bar-off",
     "voice-bar-0.9",
     "voice-bar-0.95",
     "voice-bar-0.99",

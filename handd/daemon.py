@@ -24,7 +24,7 @@ import signal
 import sys
 import time
 import traceback
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +41,7 @@ from handd.hand.ltc2605 import FakeLTC2605, I2CBus, SMBusI2C
 from handd.listen import capture
 from handd.listen.capture import AudioSource, PyAudioSource, StallingSource, WavSource
 from handd.listen.classifier import Classifier, Prediction
-from handd.listen.decision import Accepted, Decider, DecisionSettings
+from handd.listen.decision import Accepted, Decider
 from handd.listen.features import SAMPLE_RATE
 from handd.listen.speaker import SpeakerEncoder
 from handd.listen.trigger import Trigger, Window
@@ -239,10 +239,11 @@ class Pipeline:
         ):
             return  # a guided enrollment's take: it never reaches the hand
         scores = wearer.adapt(prediction)
-        voice = None
-        if wearer.owner_only and _candidate(scores, self.config.decision):
-            voice = await asyncio.to_thread(wearer.voice, prediction, window.samples)
         decider.owner_only = wearer.owner_only
+        decider.wearer_voice = wearer.has_voice_profile
+        voice = None
+        if decider.needs_voice(scores):  # owner-only, or between the threshold and the other-voice bar
+            voice = await asyncio.to_thread(wearer.voice, prediction, window.samples)
         outcome = decider.decide(scores, now, voice)
         compute_s = time.perf_counter() - started
         hand.counters["utterances"] += 1
@@ -294,6 +295,31 @@ class Pipeline:
                         "confidence": round(outcome.confidence, 4),
                         "voice_match": outcome.voice_match,
                         "voice_threshold": voice[1] if voice else None,
+                        "audio_t": round(now, 3),
+                    }
+                )
+            if outcome.reason == "other_voice":
+                record["heard_word"] = outcome.word
+                self.emit(
+                    {
+                        "event": "other_voice",
+                        "word": outcome.word,
+                        "confidence": round(outcome.confidence, 4),
+                        "voice_match": outcome.voice_match,
+                        "voice_threshold": voice[1] if voice else None,
+                        "required": outcome.required,
+                        "audio_t": round(now, 3),
+                    }
+                )
+            if outcome.reason == "voice_unverified":
+                record["heard_word"] = outcome.word
+                self.emit(
+                    {
+                        "event": "voice_unverified",
+                        "word": outcome.word,
+                        "confidence": round(outcome.confidence, 4),
+                        "required": outcome.required,
+                        "why": wearer.voice_problem(),
                         "audio_t": round(now, 3),
                     }
                 )
@@ -407,16 +433,9 @@ def _timed_classify(model: Classifier, samples: Any) -> tuple[Prediction, float]
     return prediction, time.thread_time() - started
 
 
-def _candidate(scores: Mapping[str, float], settings: DecisionSettings) -> bool:
-    """Whether the window could become a command: only then is the speaker encoder worth running."""
-    if not scores:
-        return False
-    word = max(scores, key=lambda label: scores[label])
-    return word != settings.unknown_label and scores[word] >= settings.threshold_for(word)
-
-
 def _load_speaker(config: Config, emit: logs.Emitter) -> SpeakerEncoder | None:
-    """The speaker encoder for owner-only, when an enrollment is configured; None (recorded) without."""
+    """The speaker encoder for owner-only and the other-voice bar, when an enrollment is configured; None
+    (recorded) without."""
     path = config.model.speaker_path
     if not config.decision.enrollment or not path:
         return None

@@ -9,7 +9,9 @@ import numpy as np
 from handd.cli import LEVER_NAMES
 from handd.learn.data import Clip
 from handd.learn.enroll_eval import (
+    BAR,
     LEVERS,
+    VOICE_BAR,
     Table,
     eer,
     markdown,
@@ -19,6 +21,7 @@ from handd.learn.enroll_eval import (
     validation_folds,
 )
 from handd.listen.classifier import LABELS
+from handd.listen.decision import DecisionSettings
 
 RNG = np.random.default_rng(3)
 DIM = 24
@@ -121,11 +124,23 @@ def test_the_voice_bar_lever_at_the_threshold_changes_nothing_and_above_one_is_o
     def timeless(rows: list[dict[str, object]]) -> list[dict[str, object]]:
         return [{k: v for k, v in r.items() if k not in ("fit_s", "lever")} for r in rows]
 
-    today = protocol(test, bank, ks=(1, 3), reps=1)
-    assert timeless(protocol(test, bank, ks=(1, 3), reps=1, options={"voice_bar": 0.7})) == timeless(today)
-    closed = protocol(test, bank, ks=(1, 3), reps=1, options={"voice_bar": 1.01})
+    off = protocol(test, bank, ks=(1, 3), reps=1, options=LEVERS["voice-bar-off"])
+    assert timeless(protocol(test, bank, ks=(1, 3), reps=1, options={BAR: 0.7})) == timeless(off)
+    closed = protocol(test, bank, ks=(1, 3), reps=1, options={BAR: 1.01})
     for row in closed:  # nothing in a voice below the owner-only threshold can reach 1.01
         assert row["unknown_after"] == row["unknown_owner_only"]
         assert row["others_accepted"] == row["others_accepted_owner_only"]
-    assert sum(r["others_accepted"] for r in closed) < sum(r["others_accepted"] for r in today)
-    assert all(LEVERS[name]["voice_bar"] >= 0.9 for name in LEVERS if name.startswith("voice-bar"))
+    assert sum(r["others_accepted"] for r in closed) < sum(r["others_accepted"] for r in off)
+    assert all(LEVERS[name][BAR] >= 0.9 for name in LEVERS if name.startswith("voice-bar-0"))
+
+
+def test_the_default_rows_decide_with_the_daemons_other_voice_bar() -> None:
+    assert VOICE_BAR == DecisionSettings().other_voice_threshold == 0.99
+    test = table({s: {"two": 5, "three": 5, "unknown": 8} for s in ("a", "b", "c")})
+    bank = table({"v": {"two": 6, "three": 6, "unknown": 12}, "w": {"two": 6, "unknown": 12}})
+
+    def timeless(rows: list[dict[str, object]]) -> list[dict[str, object]]:
+        return [{k: v for k, v in r.items() if k not in ("fit_s", "lever")} for r in rows]
+
+    shipped = protocol(test, bank, ks=(1, 3), reps=1)
+    assert timeless(shipped) == timeless(protocol(test, bank, ks=(1, 3), reps=1, options={BAR: 0.99}))

@@ -6,6 +6,8 @@ the wearer's takes. The real-speech figures are `handd eval enroll`'s (docs/ENRO
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -397,8 +399,8 @@ def test_the_leave_one_out_bar_sits_below_the_takes_held_out_log_odds() -> None:
     assert accepted_as("two", strict, unsure("two", 20), embed("two", WEARER, 20)) == 0.0
 
 
-def voice_barred(voice_bar: float | None, margin: float = 0.0) -> Enrollment:
-    """The wearer enrolled on "two" with a speaker-encoder voice profile and the voice-dependent bar."""
+def voice_profiled() -> Enrollment:
+    """The wearer enrolled on "two" with a speaker-encoder voice profile."""
     others = np.concatenate([voices(RNG.normal(size=DIM), 10) for _ in range(30)])
     negatives = bank()
     negatives = Negatives(negatives.embeddings, negatives.scores, others[: len(negatives)])
@@ -410,15 +412,13 @@ def voice_barred(voice_bar: float | None, margin: float = 0.0) -> Enrollment:
         bank=negatives,
         voice_windows=list(voices(WEARER, 10)),
         voice_encoder="speaker-encoder",
-        voice_bar=voice_bar,
-        voice_bar_margin=margin,
     )
 
 
 def test_the_voice_bar_refuses_in_another_voice_the_window_it_accepts_in_the_wearers() -> None:
-    enrollment = voice_barred(0.95)
+    enrollment = voice_profiled()
     voice = enrollment.voice
-    assert voice is not None and enrollment.voice_bar == 0.95
+    assert voice is not None
     wearer = next(m for m in (voice.match(v) for v in voices(WEARER, 20)) if m >= voice.threshold)
     stranger = next(
         m for m in (voice.match(v) for v in voices(RNG.normal(size=DIM), 20)) if m < voice.threshold
@@ -427,34 +427,29 @@ def test_the_voice_bar_refuses_in_another_voice_the_window_it_accepts_in_the_wea
     scores, embedding = unsure("four", 1, 0.85), embed("unknown", WEARER, 1)
     confidence = float(enrollment.adapt_many(scores, embedding)[0, LABELS.index("four")])
     assert 0.7 <= confidence < 0.95
-    assert confidence >= enrollment.required_confidence(wearer, 0.7) == 0.7  # the wearer: today's rule
-    assert confidence < enrollment.required_confidence(stranger, 0.7) == 0.95  # another voice: refused
-    assert enrollment.required_confidence(None, 0.7) == 0.95  # no voice match: towards no movement
-    assert enrollment.required_confidence(float("nan"), 0.7) == 0.95
-    assert enrollment.required_confidence(stranger, 0.97) == 0.97  # never below the decision threshold
+    need = enrollment.required_confidence
+    assert confidence >= need(wearer, 0.7, 0.95) == 0.7  # the wearer: today's rule
+    assert confidence < need(stranger, 0.7, 0.95) == 0.95  # another voice: refused
+    assert need(None, 0.7, 0.95) == 0.95  # no voice match: towards no movement
+    assert need(float("nan"), 0.7, 0.95) == 0.95
+    assert need(stranger, 0.97, 0.95) == 0.97  # never below the decision threshold
     just_below = voice.threshold - 0.05
-    assert enrollment.required_confidence(just_below, 0.7) == 0.95
-    assert voice_barred(0.95, margin=0.1).required_confidence(just_below, 0.7) == 0.7  # second threshold
-    assert voice_barred(0.95, margin=-0.1).required_confidence(voice.threshold + 0.05, 0.7) == 0.95
+    assert need(just_below, 0.7, 0.95) == 0.95
+    assert need(just_below, 0.7, 0.95, margin=0.1) == 0.7  # a second threshold below the profile's
+    assert need(voice.threshold + 0.05, 0.7, 0.95, margin=-0.1) == 0.95
 
 
 def test_a_voice_bar_at_the_threshold_or_off_is_todays_decision() -> None:
     matches = np.array([-1.0, -0.2, 0.0, 0.3, 0.9, np.nan])
+    enrollment = voice_profiled()
     for bar in (None, 0.7, 0.5):
-        enrollment = voice_barred(bar)
-        assert np.array_equal(enrollment.required_confidences(matches, 0.7), np.full(len(matches), 0.7))
-    no_profile = fit(
-        {"two": list(embed("two", WEARER, 5))}, labels=LABELS, model_sha256="f" * 64, voice_bar=0.99
-    )
-    assert no_profile.voice is None and no_profile.voice_bar is None  # nothing to tell voices apart with
+        assert np.array_equal(enrollment.required_confidences(matches, 0.7, bar), np.full(len(matches), 0.7))
+    no_profile = fit({"two": list(embed("two", WEARER, 5))}, labels=LABELS, model_sha256="f" * 64)
+    assert no_profile.voice is None  # nothing to tell voices apart with: the threshold for every voice
+    assert np.array_equal(no_profile.required_confidences(matches, 0.7, 0.99), np.full(len(matches), 0.7))
 
 
-def test_the_voice_bar_round_trips_and_is_refused_without_a_voice_profile() -> None:
-    enrollment = voice_barred(0.99, margin=0.05)
-    again = Enrollment.from_payload(enrollment.to_payload())
-    assert (again.voice_bar, again.voice_bar_margin) == (0.99, 0.05)
-    assert Enrollment.from_payload(voice_barred(None).to_payload()).voice_bar is None
-    payload = enrollment.to_payload()
-    payload["voice"] = None
-    with pytest.raises(EnrollmentError, match="voice-dependent bar without a voice profile"):
-        Enrollment.from_payload(payload, "e.json")
+def test_the_enrollment_file_holds_no_decision_policy() -> None:
+    payload = voice_profiled().to_payload()  # the bar is the config's (decision.other_voice_threshold)
+    assert not {"voice_bar", "voice_bar_margin"} & set(payload)
+    assert not {f.name for f in dataclasses.fields(Enrollment)} & {"voice_bar", "voice_bar_margin"}

@@ -4,10 +4,17 @@
 real time. The daemon says once why owner-only cannot judge; `handctl owner-only on` is refused with that
 reason; the "two" is rejected with a record saying why (no command, the hand does not move); after
 `handctl owner-only off` (a deliberate act) the "three" is a command again.
+
+The other-voice bar (owner-only off, `decision.other_voice_threshold`), through the real pipeline
+(`handd replay`) with an enrollment of felix made by `handd enroll` (tests/data/*_felix_3.wav): another
+speaker's "one" and "four" at 0.93-0.98 are rejected (``other_voice``) with the voice match in the record,
+another speaker's "five" at 1.0 passes without the speaker encoder, felix's own "one" passes; without the
+speaker encoder every word under the bar is rejected (``voice_unverified``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -20,9 +27,14 @@ from typing import Any
 
 import numpy as np
 import pytest
-from daemon_helpers import HANDD, env, records, write_config
+from daemon_helpers import HANDD, MODEL, env, records, replay, write_config
 
 from handd.listen import wavfile
+from handd.listen.decision import DecisionSettings
+from handd.listen.enroll_session import EnrollSettings
+from handd.listen.enrollment import fit
+from handd.listen.wearer import Wearer
+from handd.ops.ctl import format_enrollment
 
 DATA = Path(__file__).parent / "data"
 LEAD_S = 3.0
@@ -80,7 +92,10 @@ def test_owner_only_without_a_voice_profile_rejects_every_command() -> None:
             refused = handctl(socket_path, "owner-only", "on")
             assert refused.returncode == 1
             assert "voice profile" in refused.stderr and "rejects every command" in refused.stderr
-            assert status(socket_path)["enrollment"]["owner_only"].startswith("on, rejecting every command")
+            enrollment = status(socket_path)["enrollment"]
+            assert enrollment["owner_only"].startswith("on, rejecting every command")
+            assert enrollment["other_voice_threshold"] is None  # no enrollment: no other-voice bar
+            assert enrollment["other_voice"] == "off (no enrollment with a voice profile)"
 
             wait_for(lambda: status(socket_path)["counters"]["utterances"] >= 1, 30, process)
             time.sleep(1.5)  # any further window of the same "two"
@@ -108,3 +123,158 @@ def test_owner_only_without_a_voice_profile_rejects_every_command() -> None:
         )
     finally:
         shutil.rmtree(folder, ignore_errors=True)
+
+
+SPEAKERS = ("one_sc2gap_1", "five_sc2gap_1", "one_felix_3", "four_fsdd_2")
+"""Another speaker's "one" (0.98 here), another's "five" (1.0), the wearer's "one" (0.996), another's
+"four" (0.93): adapted confidences with the felix enrollment and the kws model."""
+
+
+@pytest.fixture(scope="module")
+def felix(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """felix's enrollment (`handd enroll`, the daemon tests' model) and a recording of `SPEAKERS`."""
+    folder = tmp_path_factory.mktemp("felix")
+    out = folder / "enrollment.json"
+    takes = [str(p) for p in sorted(DATA.glob("*_felix_3.wav"))]
+    result = subprocess.run(
+        [*HANDD, "enroll", *takes, "--out", str(out), "--model", str(MODEL)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env(),
+    )
+    assert result.returncode == 0, result.stderr
+    gap = np.zeros(int(2.5 * 16000))
+    parts = [gap]
+    for name in SPEAKERS:
+        parts += [wavfile.read(DATA / f"{name}.wav"), gap]
+    wav = folder / "voices.wav"
+    wavfile.write(wav, np.concatenate(parts))
+    return out, wav
+
+
+def outcomes(recs: list[dict[str, Any]]) -> list[tuple[str, str | None]]:
+    """Each utterance that heard a command: (the word heard, why it was rejected or None)."""
+    return [
+        (r.get("word") or r.get("heard_word"), r.get("rejected"))
+        for r in recs
+        if r.get("event") == "utterance" and (r.get("word") or r.get("heard_word"))
+    ]
+
+
+@pytest.mark.slow
+def test_another_voice_needs_the_bar_and_the_wearers_does_not(
+    felix: tuple[Path, Path], tmp_path: Path
+) -> None:
+    enrollment, wav = felix
+    config = write_config(tmp_path, wav=wav, decision={"enrollment": str(enrollment)})
+    result = replay(wav, config)
+    assert result.returncode == 0, result.stderr[-2000:]
+    recs = records(result.stdout)
+    assert outcomes(recs) == [("one", "other_voice"), ("five", None), ("one", None), ("four", "other_voice")]
+    assert [r["word"] for r in recs if r.get("event") == "command"] == ["five", "one"]
+    refused = [r for r in recs if r.get("event") == "other_voice"]
+    assert [r["word"] for r in refused] == ["one", "four"]
+    for record in refused:
+        assert record["voice_match"] < record["voice_threshold"] and record["required"] == 0.99
+        assert 0.7 <= record["confidence"] < 0.99
+    rejected = [r for r in recs if r.get("event") == "utterance" and r.get("rejected") == "other_voice"]
+    assert [r["voice_match"] for r in rejected] == [r["voice_match"] for r in refused]
+    accepted = [r for r in recs if r.get("event") == "utterance" and r.get("word")]
+    assert all("voice_match" not in r for r in accepted)  # at or above 0.99: the encoder is not run
+
+    strict = write_config(
+        tmp_path, wav=wav, decision={"enrollment": str(enrollment), "other_voice_threshold": 0.999}
+    )
+    recs = records(replay(wav, strict).stdout)
+    assert outcomes(recs) == [("one", "other_voice"), ("five", None), ("one", None), ("four", "other_voice")]
+    wearer = [r for r in recs if r.get("event") == "utterance" and r.get("word") == "one"]
+    assert wearer and wearer[0]["adapted_confidence"] < 0.999  # under the bar: its voice was measured
+    assert wearer[0]["voice_match"] >= refused[0]["voice_threshold"]  # and it is the wearer's
+
+    off = write_config(
+        tmp_path, wav=wav, decision={"enrollment": str(enrollment), "other_voice_threshold": None}
+    )
+    recs = records(replay(wav, off).stdout)
+    assert outcomes(recs) == [("one", None), ("five", None), ("one", None), ("four", None)]  # as before
+    assert not any("voice_match" in r for r in recs if r.get("event") == "utterance")
+
+
+@pytest.mark.slow
+def test_without_the_speaker_encoder_a_word_under_the_bar_is_rejected(
+    felix: tuple[Path, Path], tmp_path: Path
+) -> None:
+    enrollment, wav = felix
+    config = write_config(
+        tmp_path,
+        wav=wav,
+        decision={"enrollment": str(enrollment)},
+        model={"speaker_path": str(tmp_path / "no-such-encoder.tflite")},
+    )
+    result = replay(wav, config)
+    assert result.returncode == 0, result.stderr[-2000:]
+    recs = records(result.stdout)
+    said = [r for r in recs if r.get("event") == "other_voice_unverified"]
+    assert len(said) == 1 and "not loaded" in said[0]["why"]
+    assert outcomes(recs) == [
+        ("one", "voice_unverified"),
+        ("five", None),
+        ("one", None),
+        ("four", "voice_unverified"),
+    ]
+    unverified = [r for r in recs if r.get("event") == "voice_unverified"]
+    assert [r["word"] for r in unverified] == ["one", "four"]
+    assert all(r["required"] == 0.99 and "not loaded" in r["why"] for r in unverified)
+
+
+class NoModel:
+    """Just enough of a `Classifier` for `Wearer.status`."""
+
+    has_embedding = False
+    labels = ("zero", "one", "two", "three", "four", "five", "on", "off", "unknown")
+
+
+def test_the_status_says_whether_the_bar_is_in_force() -> None:
+    rng = np.random.default_rng(0)
+    with_voice = fit(
+        {"two": list(rng.normal(size=(3, 8)).astype(np.float32))},
+        labels=NoModel.labels,
+        model_sha256="f" * 64,
+        voice_windows=list(rng.normal(size=(6, 8)).astype(np.float32)),
+        voice_encoder="model",
+    )
+    without_voice = fit(
+        {"two": list(rng.normal(size=(3, 8)).astype(np.float32))},
+        labels=NoModel.labels,
+        model_sha256="f" * 64,
+    )
+
+    def wearer(**decision: Any) -> Wearer:
+        settings = DecisionSettings(enrollment="/nonexistent/e.json", **decision)
+        return Wearer(settings, EnrollSettings(), NoModel(), lambda record: None)  # type: ignore[arg-type]
+
+    on = wearer()
+    on.active = with_voice
+    assert on.other_voice_on and on.status()["other_voice_threshold"] == 0.99
+    assert on.status()["other_voice"] == "on: 0.99 for voices not the wearer's"
+    assert "other voices on: 0.99" in format_enrollment(on.status())
+    on.owner_only = True
+    assert (
+        on.status()["other_voice_threshold"] is None
+        and on.status()["other_voice"] == "off (owner-only is on)"
+    )
+    none = wearer()
+    assert none.status()["other_voice"] == "off (no enrollment with a voice profile)"
+    none.active = without_voice
+    assert none.status()["other_voice_threshold"] is None
+    unset = wearer(other_voice_threshold=None)
+    unset.active = with_voice
+    assert unset.status()["other_voice"] == "off (decision.other_voice_threshold)"
+    assert unset.status()["other_voice_threshold"] is None
+    blind = wearer()
+    blind.active = dataclasses.replace(
+        with_voice,
+        voice=dataclasses.replace(with_voice.voice, encoder="ge2e:x"),  # type: ignore[arg-type]
+    )
+    assert blind.status()["other_voice"].startswith("on: 0.99 for every voice, none can be measured")
+    assert blind.status()["other_voice_threshold"] == 0.99

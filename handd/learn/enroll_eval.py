@@ -6,7 +6,9 @@ Protocol (issue 15), on the test speakers of the speaker-disjoint split (`data.s
   k takes of each such word (drawn ``reps`` times with different seeds), plus up to ``free_clips`` of their
   own other-word clips as the "free speech" a guided enrollment records;
 - owner recall: their other takes of the enrolled words, before (general model) and after (enrollment),
-  a take counting when its word is the top label at the decision threshold;
+  a take counting when its word is the top label at the decision threshold; after enrollment, as the daemon
+  decides with owner-only off, a window whose voice match is below the voice profile's threshold needs the
+  other-voice bar (`DecisionSettings.other_voice_threshold`, `VOICE_BAR`) instead;
 - unknown accepted: every test clip of another word (everyone's, the owner's free-speech clips excepted)
   accepted as a command, before and after; the owner's commands of words they have too few takes of to
   enrol (``unenrolled``), before and after: a lever that touches words without takes must keep them;
@@ -40,6 +42,7 @@ from handd.errors import HanddError
 from handd.learn.data import COMMANDS, Clip, load_folder
 from handd.listen import wavfile
 from handd.listen.classifier import DEFAULT_MODEL, LABELS, Classifier
+from handd.listen.decision import DecisionSettings
 from handd.listen.enrollment import Enrollment, Negatives, fit
 from handd.listen.wearer import BANK_FORMAT, bank_path
 
@@ -50,6 +53,15 @@ SHIPPED = "shipped"
 SYNTHETIC = "synthetic_negatives"
 """A lever key, no `enrollment.fit` option: ``bank`` adds the synthetic near-words (`synthetic_clips`) to
 the bank as unknown windows; ``heads`` gives them to the verifiers of words without takes only."""
+VOICE_BAR = DecisionSettings().other_voice_threshold
+"""The other-voice bar every row is decided with unless a lever says otherwise: the daemon's default
+(`decision.other_voice_threshold`), so the default rows describe what the daemon does."""
+BAR = "voice_bar"
+"""A lever key, no `enrollment.fit` option: the other-voice bar (None: off, the decision before
+session 10)."""
+BAR_MARGIN = "voice_bar_margin"
+"""A lever key: how far below the voice profile's threshold the bar starts (negative: above it; the daemon
+uses 0)."""
 OFF = {"verifier": None, "verifier_others": 0.0, "max_false": None, "gate": None, "demote_near_other": False}
 RISE = {**OFF, "boost": 20.0, "max_false": 0.01}  # the default until the verifier: boost 20, unknown risen
 LEVERS: dict[str, dict[str, Any]] = {
@@ -94,17 +106,19 @@ LEVERS: dict[str, dict[str, Any]] = {
     "loo-1": {"loo_margin": 1.0, "loo_max": 2.0},  # each word's bar 1 below its takes' leave-one-out
     "loo-0.5": {"loo_margin": 0.5, "loo_max": 1.0},
     "loo-floor": {"loo_margin": 1.0, "loo_max": 0.0},  # only ever lowers the bar
-    # session 10: a voice-dependent bar (a soft owner-only, for owner-only off): a window whose voice match
-    # is below the owner-only threshold (minus a margin) needs this confidence to move the hand
-    "voice-bar-0.9": {"voice_bar": 0.9},
-    "voice-bar-0.95": {"voice_bar": 0.95},
-    "voice-bar-0.99": {"voice_bar": 0.99},
-    "voice-bar-0.999": {"voice_bar": 0.999},
-    "voice-bar-0.99-below-0.1": {"voice_bar": 0.99, "voice_bar_margin": 0.1},  # from 0.1 below it
-    "voice-bar-0.99-above-0.1": {"voice_bar": 0.99, "voice_bar_margin": -0.1},  # from 0.1 above it
+    # session 10: the voice-dependent bar (a soft owner-only, for owner-only off): a window whose voice match
+    # is below the owner-only threshold (minus a margin) needs this confidence to move the hand; 0.99 is now
+    # the daemon's default (`VOICE_BAR`), so `shipped` has it and `voice-bar-off` is the decision before
+    "voice-bar-off": {BAR: None},
+    "voice-bar-0.9": {BAR: 0.9},
+    "voice-bar-0.95": {BAR: 0.95},
+    "voice-bar-0.99": {BAR: 0.99},
+    "voice-bar-0.999": {BAR: 0.999},
+    "voice-bar-0.99-below-0.1": {BAR: 0.99, BAR_MARGIN: 0.1},  # from 0.1 below it
+    "voice-bar-0.99-above-0.1": {BAR: 0.99, BAR_MARGIN: -0.1},  # from 0.1 above it
 }
-"""`enrollment.fit` options measured against each other (``handd eval enroll --lever NAME``; `SYNTHETIC`
-is a key of its own)."""
+"""`enrollment.fit` options measured against each other (``handd eval enroll --lever NAME``; `SYNTHETIC`,
+`BAR` and `BAR_MARGIN` are keys of their own)."""
 
 
 @dataclass
@@ -330,7 +344,8 @@ def protocol(
     encoders: Sequence[str] | None = None,
 ) -> list[dict[str, Any]]:
     """One row per (speaker, k, rep, voice encoder) with every measured figure. ``options`` go to
-    `enrollment.fit` (the levers); a bank window of the speaker enrolled is never their negative (so the
+    `enrollment.fit` (the levers), but for `BAR` and `BAR_MARGIN` (the other-voice bar, `VOICE_BAR`
+    without them); a bank window of the speaker enrolled is never their negative (so the
     validation speakers can be measured against a bank of the others)."""
     labels, speakers = test.labels(), test.speakers()
     rows: list[dict[str, Any]] = []
@@ -393,6 +408,8 @@ def _one(
 ) -> dict[str, Any]:
     labels, speakers = test.labels(), test.speakers()
     e, p = test.embeddings, test.scores
+    fit_options = dict(options)
+    bar, bar_margin = fit_options.pop(BAR, VOICE_BAR), float(fit_options.pop(BAR_MARGIN, 0.0))
     takes = {LABELS[w]: [e[i] for i in enrol if labels[i] == w] for w in words}
     take_scores = {LABELS[w]: [p[i] for i in enrol if labels[i] == w] for w in words}
     negatives = _bank_without(bank, encoder, speaker)
@@ -407,7 +424,7 @@ def _one(
         bank=negatives,
         voice_windows=[voices[i] for i in [*enrol, *free]],
         voice_encoder=encoder,
-        **options,
+        **fit_options,
     )
     held_idx = np.array(held)
     unknown_idx = np.setdiff1d(np.flatnonzero(labels == UNKNOWN), free)
@@ -417,17 +434,20 @@ def _one(
     voice = enrollment.voice
     match = np.array([voice.match(v) for v in voices])
     owner_pass = match >= voice.threshold
-    need = enrollment.required_confidences(match, threshold)  # the voice-dependent bar, where it is on
+    need = enrollment.required_confidences(match, threshold, bar, bar_margin)  # the other-voice bar
     before_held = _decide(p[held_idx], threshold) == labels[held_idx]
     after_p = enrollment.adapt_many(p[held_idx], e[held_idx])
     after_held = _decide(after_p, need[held_idx]) == labels[held_idx]
+    # owner-only on ignores the other-voice bar (`Decider`): its figures are the threshold's and the voice's
+    owner_held = (_decide(after_p, threshold) == labels[held_idx]) & owner_pass[held_idx]
     unk_before = _decide(p[unknown_idx], threshold) != UNKNOWN
     unk_adapted = enrollment.adapt_many(p[unknown_idx], e[unknown_idx])
     unk_after = _decide(unk_adapted, need[unknown_idx]) != UNKNOWN
     unk_own = speakers[unknown_idx] == speaker
-    unk_owner_only = unk_after & owner_pass[unknown_idx]
+    unk_owner_only = (_decide(unk_adapted, threshold) != UNKNOWN) & owner_pass[unknown_idx]
     others_p = enrollment.adapt_many(p[others_cmd], e[others_cmd])
     others_accepted = _decide(others_p, need[others_cmd]) != UNKNOWN
+    others_heard = _decide(others_p, threshold) != UNKNOWN  # what owner-only's voice check is given
     mine_rest = np.setdiff1d(np.flatnonzero(~others), [*enrol, *free])
     unenrolled = np.flatnonzero(~others & (labels != UNKNOWN) & ~np.isin(labels, words))
     unenrolled_after = _decide(enrollment.adapt_many(p[unenrolled], e[unenrolled]), need[unenrolled])
@@ -441,7 +461,7 @@ def _one(
         "held": len(held),
         "recall_before": float(before_held.mean()),
         "recall_after": float(after_held.mean()),
-        "recall_owner_only": float((after_held & owner_pass[held_idx]).mean()),
+        "recall_owner_only": float(owner_held.mean()),
         "unknown_before": float(unk_before.mean()),
         "unknown_after": float(unk_after.mean()),
         "unknown_owner_only": float(unk_owner_only.mean()),
@@ -449,9 +469,9 @@ def _one(
         "unknown_others_after": float(unk_after[~unk_own].mean()) if (~unk_own).any() else None,
         "others_commands": len(others_cmd),
         "others_accepted": float(others_accepted.mean()),
-        "others_accepted_owner_only": float((others_accepted & owner_pass[others_cmd]).mean()),
-        "others_rejected_by_voice": float(1.0 - owner_pass[others_cmd][others_accepted].mean())
-        if others_accepted.any()
+        "others_accepted_owner_only": float((others_heard & owner_pass[others_cmd]).mean()),
+        "others_rejected_by_voice": float(1.0 - owner_pass[others_cmd][others_heard].mean())
+        if others_heard.any()
         else float("nan"),
         "voice_eer": eer(match[mine_rest], match[others]),
         "unenrolled": len(unenrolled),  # the owner's commands of words too few takes to enrol

@@ -16,6 +16,15 @@ Pure and synchronous, on audio time (``now`` in stream seconds). Rules, in the o
    (``reason="no_voice_profile"``). For a prosthetic hand a movement nobody wanted is worse than a missed
    word; ``handctl stop`` still relaxes, and ``handctl owner-only off`` (a deliberate act) lets words
    through again.
+6. With owner-only off and an enrollment with a voice profile active (`Decider.wearer_voice`), a voice
+   that is not the wearer's needs a higher confidence, ``other_voice_threshold`` (0.99 by default; never
+   below the word's own threshold): a word below it whose voice match is below the profile's threshold is
+   rejected (``reason="other_voice"``), ``off`` included, and so is one whose voice could not be measured
+   (the profile's speaker encoder not loaded: ``reason="voice_unverified"``, towards no movement). The
+   wearer's voice keeps the threshold. A window at or above the bar needs no voice match
+   (`Decider.needs_voice`), so the speaker encoder runs only for the windows between the two. The bar
+   turns away other speakers' near-words ("forward" heard as "four") that the wearer's enrollment cannot,
+   at the price of a share of their real commands (docs/ENROLL.md).
 """
 
 from __future__ import annotations
@@ -39,6 +48,8 @@ RejectReason = Literal[
     "refractory",
     "not_owner",
     "no_voice_profile",
+    "other_voice",
+    "voice_unverified",
 ]
 
 
@@ -73,6 +84,14 @@ class DecisionSettings:
         "accept commands only in the enrolled wearer's voice (needs an enrollment with a voice profile; "
         "without a usable one every command is rejected)",
     )
+    other_voice_threshold: float | None = setting(
+        0.99,
+        "with owner-only off and an enrollment with a voice profile: the minimum top-1 probability for a "
+        "word in a voice that is not the wearer's, or that cannot be measured (0-1; null, or a value at or "
+        "below a word's threshold: that threshold for every voice)",
+        min=0.0,
+        max=1.0,
+    )
 
     def check(self, key_path: str) -> None:
         prefix = f"{key_path}." if key_path else ""
@@ -104,6 +123,18 @@ class DecisionSettings:
     def threshold_for(self, word: str) -> float:
         return self.word_thresholds.get(word, self.threshold)
 
+    def other_voice_bar(self, word: str) -> float | None:
+        """The confidence ``word`` needs in a voice that is not the wearer's (owner-only off, a voice
+        profile active), or None where the bar changes nothing for it (off, or not above its threshold)."""
+        bar = self.other_voice_threshold
+        return bar if bar is not None and bar > self.threshold_for(word) else None
+
+    @property
+    def other_voice_on(self) -> bool:
+        """Whether the other-voice bar is above the threshold of some word."""
+        words = [label for label in LABELS if label != self.unknown_label]
+        return any(self.other_voice_bar(word) is not None for word in words)
+
 
 @dataclass(frozen=True)
 class Accepted:
@@ -123,10 +154,13 @@ class Rejected:
     audio_t: float
     reason: RejectReason
     voice_match: float | None = None
+    required: float | None = None
+    """The confidence the word needed in this voice (``other_voice``, ``voice_unverified``)."""
 
 
 class Decider:
-    """Thresholds, unknown rejection and the refractory time; one call per classified window."""
+    """Thresholds, unknown rejection, the refractory time and the voice rules; one call per classified
+    window."""
 
     def __init__(self, settings: DecisionSettings | None = None) -> None:
         self.settings = settings or DecisionSettings()
@@ -135,19 +169,39 @@ class Decider:
         """The outcome of the latest call, with the rejection reason."""
         self.owner_only = self.settings.owner_only
         """Owner-only mode now (the config's value at start; `handctl owner-only` switches it)."""
+        self.wearer_voice = False
+        """Whether an enrollment with a voice profile is active now (the daemon sets it each window): only
+        then does a voice that is not the wearer's need ``other_voice_threshold``."""
 
     @property
     def last_reason(self) -> str | None:
         """Why the latest window was rejected (None when it was accepted or nothing was decided yet)."""
         return self.last.reason if isinstance(self.last, Rejected) else None
 
+    def needs_voice(self, scores: Mapping[str, float]) -> bool:
+        """Whether the decision of ``scores`` depends on whose voice it is, so the speaker encoder must run
+        first: in owner-only mode, any window whose top word reaches its threshold; with owner-only off and
+        the other-voice bar on, one whose top word lies between its threshold and the bar."""
+        top = self._top(scores)
+        if top is None:
+            return False
+        word, confidence = top
+        if word == self.settings.unknown_label or not confidence >= self.settings.threshold_for(word):
+            return False
+        if self.owner_only:
+            return True
+        bar = self._other_voice_bar(word)
+        return bar is not None and confidence < bar
+
     def step(
         self, scores: Mapping[str, float], now: float, voice: tuple[float, float] | None = None
     ) -> Accepted | None:
         """The accepted word for ``scores`` at audio time ``now``, or None (see `last_reason`).
 
-        ``voice`` is (match, threshold) against the wearer's voice profile; None when there is no usable
-        profile (owner-only then rejects every word: ``no_voice_profile``)."""
+        ``voice`` is (match, threshold) against the wearer's voice profile; None when it was not measured
+        (no usable profile: owner-only then rejects every word, ``no_voice_profile``; a word below the
+        other-voice bar is rejected, ``voice_unverified``). Call `needs_voice` first: a voice left
+        unmeasured where it is needed fails towards no movement."""
         outcome = self.decide(scores, now, voice)
         return outcome if isinstance(outcome, Accepted) else None
 
@@ -161,6 +215,17 @@ class Decider:
                 outcome = Rejected(outcome.word, outcome.confidence, now, "no_voice_profile")
             elif not voice[0] >= voice[1]:  # NaN fails too
                 outcome = Rejected(outcome.word, outcome.confidence, now, "not_owner", round(voice[0], 4))
+        elif isinstance(outcome, Accepted):
+            bar = self._other_voice_bar(outcome.word)
+            if bar is not None and outcome.confidence < bar:
+                if voice is None:  # a voice that cannot be told is not taken for the wearer's
+                    outcome = Rejected(
+                        outcome.word, outcome.confidence, now, "voice_unverified", required=bar
+                    )
+                elif not voice[0] >= voice[1]:  # NaN fails too
+                    outcome = Rejected(
+                        outcome.word, outcome.confidence, now, "other_voice", round(voice[0], 4), bar
+                    )
         if isinstance(outcome, Accepted):
             self._last_accepted_t = now
         self.last = outcome
@@ -170,6 +235,16 @@ class Decider:
         """Forget the refractory time (e.g. after the stream restarts)."""
         self._last_accepted_t = None
         self.last = None
+
+    def _other_voice_bar(self, word: str) -> float | None:
+        return self.settings.other_voice_bar(word) if self.wearer_voice and not self.owner_only else None
+
+    @staticmethod
+    def _top(scores: Mapping[str, float]) -> tuple[str, float] | None:
+        if not scores:
+            return None
+        word = max(scores, key=lambda label: float(scores[label]))
+        return word, float(scores[word])
 
     def _decide(self, scores: Mapping[str, float], now: float) -> Accepted | Rejected:
         s = self.settings

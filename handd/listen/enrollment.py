@@ -72,10 +72,6 @@ VOICE_FALSE_ACCEPT = 0.05
 """Owner-only's voice threshold is set where this share of the bank's other voices would pass ..."""
 OWNER_MISS = 0.02
 """... unless that would reject more than this share of the wearer's own enrollment windows."""
-VOICE_BAR: float | None = None
-"""The voice-dependent bar (``voice_bar``, off by default; docs/ENROLL.md measures it): the confidence a
-command needs in a window whose voice does not match the wearer's, when owner-only is off. None: every
-voice gets the decision threshold."""
 
 
 def _normalize(x: npt.NDArray[Any]) -> FloatArray:
@@ -169,14 +165,6 @@ class Enrollment:
     """An enrolled word is demoted by ``demote`` per unit of its verifier's log-odds below this (None:
     off; a word without a head, fewer than `VERIFIER_MIN_TAKES` takes, is not)."""
     bank_heads: Mapping[str, FloatArray] = field(default_factory=dict)
-    voice_bar: float | None = VOICE_BAR
-    """A soft owner-only (None: off): a window whose voice match is below the profile's threshold minus
-    ``voice_bar_margin``, or unknown (no speaker encoder), needs this confidence (at least the decision
-    threshold) to become a command; the wearer's voice keeps the decision threshold
-    (`required_confidence`)."""
-    voice_bar_margin: float = 0.0
-    """How far below the voice profile's owner-only threshold the voice-dependent bar starts (negative:
-    above it)."""
     """Verifiers of the words without one of their own (no takes or too few: ``verify_all``), fitted on
     the bank's windows of the word against everything else; applied like the enrolled words' heads."""
 
@@ -210,21 +198,29 @@ class Enrollment:
     def _levers(self) -> _Levers:
         return _Levers(self.boost, self.gate, self.demote)
 
-    def required_confidence(self, match: float | None, threshold: float) -> float:
-        """The confidence a window's top command needs at decision ``threshold``, given its voice ``match``
-        to the wearer's profile (None: not measured). Without `voice_bar` (or a voice profile), the
-        threshold; with it, ``max(threshold, voice_bar)`` for a voice that is not the wearer's or that could
-        not be told (fails towards no movement), the threshold for the wearer's."""
-        return float(self.required_confidences(np.array([np.nan if match is None else match]), threshold)[0])
+    def required_confidence(
+        self, match: float | None, threshold: float, bar: float | None, margin: float = 0.0
+    ) -> float:
+        """The confidence a window's top command needs at decision ``threshold`` with owner-only off, given
+        its voice ``match`` to the wearer's profile (None: not measured) and the other-voice ``bar``
+        (`DecisionSettings.other_voice_threshold`; None: off). Without a bar (or a voice profile), the
+        threshold; with one, ``max(threshold, bar)`` for a voice that is not the wearer's (below the
+        profile's threshold minus ``margin``) or that could not be told (fails towards no movement), the
+        threshold for the wearer's. `handd.listen.decision.Decider` applies the same rule in the daemon
+        (margin 0; a test keeps the two alike)."""
+        matches = np.array([np.nan if match is None else match])
+        return float(self.required_confidences(matches, threshold, bar, margin)[0])
 
-    def required_confidences(self, matches: npt.NDArray[Any], threshold: float) -> npt.NDArray[np.float64]:
+    def required_confidences(
+        self, matches: npt.NDArray[Any], threshold: float, bar: float | None, margin: float = 0.0
+    ) -> npt.NDArray[np.float64]:
         """`required_confidence` for each of ``matches`` (NaN: not measured)."""
         matches = np.asarray(matches, np.float64)
         need = np.full(matches.shape, float(threshold))
-        if self.voice_bar is None or self.voice is None:
+        if bar is None or self.voice is None:
             return need
-        wearer = matches >= self.voice.threshold - self.voice_bar_margin  # NaN compares false: the bar
-        return np.where(wearer, need, max(float(threshold), self.voice_bar))
+        wearer = matches >= self.voice.threshold - margin  # NaN compares false: the bar
+        return np.where(wearer, need, max(float(threshold), bar))
 
     @staticmethod
     def _matches(z: FloatArray, takes: FloatArray) -> FloatArray:
@@ -265,11 +261,6 @@ class Enrollment:
             "demote": self.demote,
             "unknown_offset": self.unknown_offset,
             "verifier": self.verifier,
-            **(
-                {}
-                if self.voice_bar is None
-                else {"voice_bar": self.voice_bar, "voice_bar_margin": self.voice_bar_margin}
-            ),
             **(
                 {"bank_heads": {w: _floats(h) for w, h in self.bank_heads.items()}} if self.bank_heads else {}
             ),
@@ -346,13 +337,8 @@ class Enrollment:
             verifier = payload.get("verifier")
             if bank_heads and verifier is None:
                 raise EnrollmentError(path, "bank verifiers without a verifier threshold")
-            voice_bar = payload.get("voice_bar")
-            if voice_bar is not None and voice is None:
-                raise EnrollmentError(path, "a voice-dependent bar without a voice profile")
             return cls(
                 bank_heads=bank_heads,
-                voice_bar=None if voice_bar is None else float(voice_bar),
-                voice_bar_margin=float(payload.get("voice_bar_margin", 0.0)),
                 verifier=None if verifier is None else float(verifier),
                 gate=None if gate is None else float(gate),
                 demote=float(payload.get("demote", DEMOTE)),
@@ -503,8 +489,6 @@ def fit(
     hard_negatives: Negatives | None = None,
     loo_margin: float | None = None,
     loo_max: float = 2.0,
-    voice_bar: float | None = VOICE_BAR,
-    voice_bar_margin: float = 0.0,
 ) -> Enrollment:
     """An enrollment from the wearer's takes (word -> embeddings) and what calibrates it.
 
@@ -527,9 +511,8 @@ def fit(
     negative, plus ``hard_negatives`` if given (e.g. synthetic near-words, for these heads only); with
     ``verify_few`` words with one or two takes too, their takes among the positives. With ``loo_margin``
     each enrolled word's bar is ``loo_margin`` below the lowest leave-one-out log-odds of its takes (at
-    most ``loo_max``) instead of ``verifier``. With ``voice_bar`` (and a voice profile) a window whose voice
-    match is below the profile's threshold minus ``voice_bar_margin`` needs that confidence to be a command
-    (`Enrollment.required_confidence`): a soft owner-only for when owner-only is off.
+    most ``loo_max``) instead of ``verifier``. (The other-voice bar is no fit option but a decision policy,
+    `DecisionSettings.other_voice_threshold`: `Enrollment.required_confidence`.)
     """
     started = time.perf_counter()
     labels = tuple(labels)
@@ -697,8 +680,6 @@ def fit(
         demote=demote,
         verifier=verifier,
         bank_heads=bank_heads,
-        voice_bar=voice_bar if voice is not None else None,
-        voice_bar_margin=voice_bar_margin,
     )
 
 

@@ -3,9 +3,10 @@
 `Wearer.load` reads the configured enrollment at start. A missing file is no enrollment; a corrupt one, one
 of another format or one made for another model is refused with one ``enrollment_refused`` record naming
 the file and why, and the daemon runs on the general model. `adapt` applies the enrollment to a window's
-prediction; `voice` gives (match, threshold) for owner-only. A guided session (`start`) takes the windows
-(`window` returns True for each one it consumed, so the daemon does not act on them) until it has its
-takes and free speech; `finish` then fits, saves (atomically, `enroll_store`) and activates the new
+prediction; `voice` gives (match, threshold) for owner-only and the other-voice bar
+(`DecisionSettings.other_voice_threshold`, which `Decider` applies). A guided session (`start`) takes the
+windows (`window` returns True for each one it consumed, so the daemon does not act on them) until it has
+its takes and free speech; `finish` then fits, saves (atomically, `enroll_store`) and activates the new
 enrollment. The hand side of enrolling (relaxed, disarmed) is the daemon's business.
 """
 
@@ -152,7 +153,8 @@ class Wearer:
         self._say_if_closed()
 
     def _say_if_closed(self) -> None:
-        """One record when owner-only is on without a usable voice profile: it then rejects every word."""
+        """One record when owner-only is on without a usable voice profile: it then rejects every word;
+        likewise when the other-voice bar is on but the profile's voices cannot be measured."""
         if self.owner_only and not self.voice_available:
             self.emit(
                 {
@@ -160,6 +162,15 @@ class Wearer:
                     "why": self.voice_problem(),
                     "commands": "rejected (no_voice_profile) until an enrollment with a voice profile is "
                     "active or owner-only is turned off",
+                }
+            )
+        elif not self.owner_only and self.other_voice_on and not self.voice_available:
+            self.emit(
+                {
+                    "event": "other_voice_unverified",
+                    "why": self.voice_problem(),
+                    "commands": f"below {self.settings.other_voice_threshold} rejected (voice_unverified) "
+                    "in every voice until the speaker encoder loads",
                 }
             )
 
@@ -186,6 +197,17 @@ class Wearer:
         return self.active.adapt_scores(prediction.scores, prediction.embedding)
 
     @property
+    def has_voice_profile(self) -> bool:
+        """Whether the active enrollment has a voice profile (then, with owner-only off, the other-voice bar
+        applies: to a voice that is not the wearer's, or to every voice if it cannot be measured)."""
+        return self.active is not None and self.active.voice is not None
+
+    @property
+    def other_voice_on(self) -> bool:
+        """Whether the other-voice bar is in force now (a voice profile, owner-only off, the bar set)."""
+        return self.has_voice_profile and not self.owner_only and self.settings.other_voice_on
+
+    @property
     def voice_available(self) -> bool:
         """Whether the active enrollment's voice profile can be matched (its encoder is the one loaded)."""
         voice = self.active.voice if self.active is not None else None
@@ -195,7 +217,8 @@ class Wearer:
 
     def voice(self, prediction: Prediction, samples: npt.NDArray[Any]) -> tuple[float, float] | None:
         """(match, threshold) of the window's voice against the wearer's, when there is a profile
-        (the speaker encoder's ~0.1-1 s: call it in a thread, and only when owner-only needs it)."""
+        (the speaker encoder's ~0.1-1 s: call it in a thread, and only when the decision needs it:
+        `Decider.needs_voice`)."""
         active = self.active
         if active is None or active.voice is None or not self.voice_available:
             return None
@@ -216,6 +239,7 @@ class Wearer:
             "active": self.active is not None,
             "file": str(self.path) if self.path else None,
             "owner_only": owner,
+            **self._other_voice_status(),
         }
         if self.active is not None:
             status.update(self.active.summary())
@@ -224,6 +248,22 @@ class Wearer:
         if self.session is not None:
             status["session"] = self.session.status()
         return status
+
+    def _other_voice_status(self) -> Record:
+        """``other_voice``: whether (and why not) a voice that is not the wearer's needs a higher confidence;
+        ``other_voice_threshold``: that confidence while the bar is in force, else None."""
+        bar = self.settings.other_voice_threshold
+        if not self.settings.other_voice_on:
+            text = "off (decision.other_voice_threshold)"
+        elif not self.has_voice_profile:
+            text = "off (no enrollment with a voice profile)"
+        elif self.owner_only:
+            text = "off (owner-only is on)"
+        elif not self.voice_available:
+            text = f"on: {bar} for every voice, none can be measured ({self.voice_problem()})"
+        else:
+            text = f"on: {bar} for voices not the wearer's"
+        return {"other_voice": text, "other_voice_threshold": bar if self.other_voice_on else None}
 
     def set_owner_only(self, on: bool) -> Record:
         if on and not self.voice_available:
@@ -240,6 +280,7 @@ class Wearer:
             )
         self.owner_only = on
         self.emit({"event": "owner_only", "on": on})
+        self._say_if_closed()  # off, with a profile whose voices cannot be measured: the bar for every voice
         return {"owner_only": on}
 
     def start(self, args: Mapping[str, Any], now: float) -> Record:

@@ -518,6 +518,7 @@ def format_enrollment(enrollment: dict[str, Any]) -> str:
         f"takes    {taken}",
         f"voice    {voice}",
         f"owner-only {enrollment.get('owner_only', 'off')}",
+        *([f"other voices {enrollment['other_voice']}"] if enrollment.get("other_voice") else []),
         f"file     {enrollment.get('file')}",
     ]
     return "\n".join(lines)
