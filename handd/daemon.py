@@ -41,7 +41,7 @@ from handd.hand.ltc2605 import FakeLTC2605, I2CBus, SMBusI2C
 from handd.listen import capture
 from handd.listen.capture import AudioSource, PyAudioSource, StallingSource, WavSource
 from handd.listen.classifier import Classifier, Prediction
-from handd.listen.decision import Accepted, Decider
+from handd.listen.decision import Accepted, Decider, Rejected
 from handd.listen.features import SAMPLE_RATE
 from handd.listen.speaker import SpeakerEncoder
 from handd.listen.trigger import Trigger, Window
@@ -275,54 +275,10 @@ class Pipeline:
         else:
             hand.counters["rejected"] += 1
             record.update(word=None, rejected=outcome.reason)
-            if outcome.reason == "no_voice_profile":
+            turned_away = _voice_rejection(outcome, voice, wearer.voice_problem, now)
+            if turned_away is not None:
                 record["heard_word"] = outcome.word
-                self.emit(
-                    {
-                        "event": "owner_unverified",
-                        "word": outcome.word,
-                        "confidence": round(outcome.confidence, 4),
-                        "why": wearer.voice_problem(),
-                        "audio_t": round(now, 3),
-                    }
-                )
-            if outcome.reason == "not_owner":
-                record["heard_word"] = outcome.word
-                self.emit(
-                    {
-                        "event": "not_owner",
-                        "word": outcome.word,
-                        "confidence": round(outcome.confidence, 4),
-                        "voice_match": outcome.voice_match,
-                        "voice_threshold": voice[1] if voice else None,
-                        "audio_t": round(now, 3),
-                    }
-                )
-            if outcome.reason == "other_voice":
-                record["heard_word"] = outcome.word
-                self.emit(
-                    {
-                        "event": "other_voice",
-                        "word": outcome.word,
-                        "confidence": round(outcome.confidence, 4),
-                        "voice_match": outcome.voice_match,
-                        "voice_threshold": voice[1] if voice else None,
-                        "required": outcome.required,
-                        "audio_t": round(now, 3),
-                    }
-                )
-            if outcome.reason == "voice_unverified":
-                record["heard_word"] = outcome.word
-                self.emit(
-                    {
-                        "event": "voice_unverified",
-                        "word": outcome.word,
-                        "confidence": round(outcome.confidence, 4),
-                        "required": outcome.required,
-                        "why": wearer.voice_problem(),
-                        "audio_t": round(now, 3),
-                    }
-                )
+                self.emit(turned_away)
         record["codes"] = list(hand.controller.status().get("codes", []))
         self.emit(record)
         self.notifier.status(f"state {hand.gestures.state}; last {record.get('word') or '-'}")
@@ -431,6 +387,42 @@ def _timed_classify(model: Classifier, samples: Any) -> tuple[Prediction, float]
     started = time.thread_time()
     prediction = model.classify(samples)
     return prediction, time.thread_time() - started
+
+
+_VOICE_EVENTS = {
+    "no_voice_profile": "owner_unverified",
+    "not_owner": "not_owner",
+    "other_voice": "other_voice",
+    "voice_unverified": "voice_unverified",
+}
+"""The record each voice rejection (owner-only, the other-voice bar) emits, by rejection reason."""
+
+
+def _voice_rejection(
+    outcome: Rejected,
+    voice: tuple[float, float] | None,
+    voice_problem: Callable[[], str],
+    now: float,
+) -> dict[str, Any] | None:
+    """The record of a window turned away for its voice, or None when its reason is not a voice's: the
+    match and the profile's threshold when the voice was measured, the confidence the bar required, and why
+    a voice could not be measured."""
+    event = _VOICE_EVENTS.get(outcome.reason)
+    if event is None:
+        return None
+    record: dict[str, Any] = {
+        "event": event,
+        "word": outcome.word,
+        "confidence": round(outcome.confidence, 4),
+    }
+    if outcome.reason in ("not_owner", "other_voice"):
+        record.update(voice_match=outcome.voice_match, voice_threshold=voice[1] if voice else None)
+    if outcome.reason in ("other_voice", "voice_unverified"):
+        record["required"] = outcome.required
+    if outcome.reason in ("no_voice_profile", "voice_unverified"):
+        record["why"] = voice_problem()
+    record["audio_t"] = round(now, 3)
+    return record
 
 
 def _load_speaker(config: Config, emit: logs.Emitter) -> SpeakerEncoder | None:
