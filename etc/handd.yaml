@@ -94,10 +94,10 @@ decision:
   # with owner-only off and an enrollment with a voice profile: the confidence a word needs in a voice that
   # is not the wearer's (below the voice profile's threshold), or in any voice when the speaker encoder is
   # not loaded; the wearer's voice keeps `threshold`. The speaker encoder runs only for windows between
-  # the two (about 45 ms of one core each here). What it does, on the test speakers enrolled with 5 takes a
-  # word: other words accepted as commands 2.3 % -> 0.9 % for the same 99.3 % of the wearer's commands;
-  # what it costs: other speakers' commands accepted 93.5 % -> 59 % (docs/ENROLL.md). null (or a value at
-  # or below `threshold`): every voice gets `threshold`
+  # the two (about 45 ms of one core each here). What it does (measured at threshold 0.7, on the test
+  # speakers enrolled with 5 takes a word): other words accepted as commands 2.3 % -> 0.9 % for the same
+  # 99.3 % of the wearer's commands; what it costs: other speakers' commands accepted 93.5 % -> 59 %
+  # (docs/ENROLL.md). null (or a value at or below `threshold`): every voice gets `threshold`
   other_voice_threshold: 0.99
 
 enroll:
