@@ -24,7 +24,7 @@ import signal
 import sys
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -586,30 +586,61 @@ def _run(config_path: Path | None, socket_path: Path | None, emit: logs.Emitter)
     )
     clock = AudioClock()
     path = socket_path or Path(config.control.socket_path)
-    held: list[BusLock] = []  # the socket's lock, then the board's; released in reverse, after the relax
-    try:
+    with contextlib.ExitStack() as stack:
         try:
-            held.append(claim_socket(path))  # a second daemon on this socket stops here, before anything
-            emit({"event": "socket_locked", "lock": str(held[-1].path)})
-            source = open_source(config, emit)  # a bad recording fails here, before the bus is touched
-            held.append(BusLock.acquire(bus_lock_path(config, path)))  # one daemon per board, here
-            emit({"event": "bus_locked", "lock": str(held[-1].path)})
-            bus = open_bus(config, clock.now, emit)
+            pipeline = stack.enter_context(start_up(config, path, emit, clock, Notifier.from_env()))
         except HanddError as error:
             emit({"event": "crash", **error.context()})
             fatal("handd", str(error))
             return EXIT_ERROR
-        pipeline = Pipeline(config, source, bus, emit, Notifier.from_env(), path, clock=clock)
         exit_code = asyncio.run(pipeline.run())
-    finally:
-        # After the final relax and the socket's removal (`Pipeline.run`): nobody else may write to the
-        # board, or bind the socket, before. A killed daemon's locks go with it (the kernel drops them).
-        for lock in reversed(held):
-            lock.release()
     if pipeline.failure is not None:
         fatal("handd", pipeline.failure)
     _report_log_errors(emit)
     return exit_code
+
+
+@contextlib.contextmanager
+def start_up(
+    config: Config,
+    socket_path: Path,
+    emit: logs.Emitter,
+    clock: AudioClock,
+    notifier: Notifier,
+    *,
+    source: AudioSource | None = None,
+    bus: I2CBus | None = None,
+    live: bool = True,
+) -> Iterator[Pipeline]:
+    """`handd run`'s start-up, as a context: the `Pipeline`, with the socket, the audio source, the bus and
+    their locks held until the context ends.
+
+    In order: claim the control socket (`claim_socket`: a second daemon on this socket stops here, before
+    anything), open the audio source (a bad recording fails here, before the bus is touched), take the
+    board's bus lock (one daemon per board), open the bus. Each is registered for release the moment it is
+    had, so a step that fails, or the end of the context, releases what was had in reverse order: close the
+    bus, release the bus lock, close the source, release the socket's lock. The pipeline's own `run` stops
+    capture, relaxes every channel and closes the bus and the socket first; the closes here are the same
+    idempotent calls, for a context that ends without the pipeline having run (nothing written to the
+    board then: the hand is as it was). The locks go last: nobody else may write to the board, or bind the
+    socket, before the final relax and the socket's removal. A killed daemon's locks go with it (the kernel
+    drops them).
+
+    ``source``, ``bus``: hostile ones for the fault bench (`bench.faults`), adopted as if opened here (closed
+    on the way out); None: from the config, as `handd run` opens them. ``live``: `Pipeline.live`.
+    """
+    with contextlib.ExitStack() as stack:
+        socket_lock = claim_socket(socket_path)
+        stack.callback(socket_lock.release)
+        emit({"event": "socket_locked", "lock": str(socket_lock.path)})
+        opened_source = source if source is not None else open_source(config, emit)
+        stack.callback(opened_source.close)
+        bus_lock = BusLock.acquire(bus_lock_path(config, socket_path))
+        stack.callback(bus_lock.release)
+        emit({"event": "bus_locked", "lock": str(bus_lock.path)})
+        opened_bus = bus if bus is not None else open_bus(config, clock.now, emit)
+        stack.callback(opened_bus.close)
+        yield Pipeline(config, opened_source, opened_bus, emit, notifier, socket_path, clock=clock, live=live)
 
 
 def _report_log_errors(emit: logs.Emitter) -> None:

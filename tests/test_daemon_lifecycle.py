@@ -7,20 +7,24 @@ import asyncio
 import os
 import subprocess
 import time
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+import structlog
 from daemon_helpers import HANDD, MODEL, env, records
 from live_helpers import Daemon, dac_codes, error_lines, live_config, remove, short_dir
 
-from handd.config import load_config
-from handd.daemon import AudioClock, Pipeline
+from handd import daemon
+from handd.config import Config, load_config
+from handd.daemon import AudioClock, Pipeline, bus_lock_path
 from handd.errors import BusLockError
 from handd.hand.buslock import BusLock, lock_path
-from handd.hand.ltc2605 import FakeLTC2605
+from handd.hand.ltc2605 import FakeLTC2605, I2CBus
+from handd.listen.capture import AudioSource
 from handd.logs import Emitter
+from handd.ops.control import socket_lock_path
 from handd.ops.notify import Notifier
 
 pytestmark = pytest.mark.slow  # each test starts one to three daemons (a model load each)
@@ -275,3 +279,159 @@ def test_a_microphone_that_does_not_open_is_an_audio_fault_until_it_delivers(fol
     assert resumed["fault_cleared"] is True and resumed["state"] == "disarmed"
     assert events.index("audio_stall") < events.index("audio_resumed")
     assert bus.outputs == [0] * 8
+
+
+# -- start-up cleanup: a step that fails releases what the earlier ones opened, in reverse order ------------
+
+
+def _locked(path: Path) -> bool:
+    """Whether another holder has ``path``'s flock now (taking it for an instant to see)."""
+    try:
+        BusLock.acquire(path).release()
+    except BusLockError as error:
+        assert error.held, error
+        return True
+    return False
+
+
+class _Recorder:
+    """What `handd run`'s start-up opened and closed, and which locks were held at each close."""
+
+    def __init__(self, sock: Path, config: Path) -> None:
+        self.locks = {"socket": socket_lock_path(sock), "bus": bus_lock_path(load_config(config), sock)}
+        self.opened: list[str] = []
+        self.closes: list[tuple[str, dict[str, bool]]] = []
+        self.bus: FakeLTC2605 | None = None
+
+    def closed(self, what: str) -> None:
+        self.closes.append((what, {name: _locked(path) for name, path in self.locks.items()}))
+
+
+class _RecordingSource:
+    """The configured source (`daemon.open_source`), its closes recorded."""
+
+    def __init__(self, inner: AudioSource, recorder: _Recorder) -> None:
+        self.inner = inner
+        self.recorder = recorder
+
+    @property
+    def dropped(self) -> int:
+        return self.inner.dropped
+
+    def frames(self) -> AsyncIterator[np.ndarray]:
+        return self.inner.frames()
+
+    def close(self) -> None:
+        self.recorder.closed("source")
+        self.inner.close()
+
+
+class _RecordingBus:
+    """The configured (simulated) bus (`daemon.open_bus`), its closes recorded."""
+
+    blocking = False
+
+    def __init__(self, inner: FakeLTC2605, recorder: _Recorder) -> None:
+        self.inner = inner
+        self.recorder = recorder
+
+    def write_block(self, address: int, command: int, data: bytes) -> None:
+        self.inner.write_block(address, command, data)
+
+    def close(self) -> None:
+        self.recorder.closed("bus")
+        self.inner.close()
+
+
+@pytest.fixture
+def recorded(monkeypatch: pytest.MonkeyPatch) -> Iterator[Callable[[Path, Path], _Recorder]]:
+    """`daemon._run`'s source and bus wrapped to record their closes (the daemon's own start-up code, in
+    this process); structlog's configuration as it was afterwards (`_run` configures it)."""
+    saved = structlog.get_config()
+    monkeypatch.delenv("INVOCATION_ID", raising=False)
+    monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
+
+    def recorder(sock: Path, config: Path) -> _Recorder:
+        record = _Recorder(sock, config)
+        real_source, real_bus = daemon.open_source, daemon.open_bus
+
+        def open_source(config: Config, emit: Emitter) -> AudioSource:
+            source = real_source(config, emit)
+            record.opened.append("source")
+            return _RecordingSource(source, record)
+
+        def open_bus(config: Config, clock: Callable[[], float], emit: Emitter) -> I2CBus:
+            bus = real_bus(config, clock, emit)
+            assert isinstance(bus, FakeLTC2605)
+            record.opened.append("bus")
+            record.bus = bus
+            return _RecordingBus(bus, record)
+
+        monkeypatch.setattr(daemon, "open_source", open_source)
+        monkeypatch.setattr(daemon, "open_bus", open_bus)
+        return record
+
+    yield recorder
+    structlog.configure(**saved)
+
+
+def _long_socket(folder: Path) -> Path:
+    """A socket path past sun_path's 107 bytes: the lock beside it opens, the bind refuses it."""
+    deep = folder / ("d" * 60) / ("e" * 60)
+    deep.mkdir(parents=True)
+    return deep / "c.sock"
+
+
+# step: (what fails, the config's sections, the socket (in the folder), the exit code, what was opened)
+START_UP_FAILURES = {
+    "socket in use": ({}, "c.sock", 1, []),
+    "bad recording": ({"audio": {"wav_path": "/nonexistent/quiet.wav"}}, "c.sock", 1, []),
+    "bus lock held": ({}, "c.sock", 1, ["source"]),
+    "bus will not open": (
+        {"hardware": {"simulated_record": "/nonexistent/board.jsonl"}},
+        "c.sock",
+        1,
+        ["source"],
+    ),
+    "model will not load": ({"model": {"path": "/nonexistent/kws.tflite"}}, "c.sock", 2, ["source", "bus"]),
+    "socket will not listen": ({}, "long", 1, ["source", "bus"]),
+}
+
+
+@pytest.mark.parametrize("step", list(START_UP_FAILURES))
+def test_a_failed_start_up_step_releases_what_was_opened_in_reverse_order(
+    step: str, folder: Path, recorded: Callable[[Path, Path], _Recorder], capsys: pytest.CaptureFixture[str]
+) -> None:
+    sections, sock_name, exit_code, opened = START_UP_FAILURES[step]
+    sock = _long_socket(folder) if sock_name == "long" else folder / sock_name
+    config = live_config(folder, **sections)
+    record = recorded(sock, config)
+    holder = None
+    if step == "socket in use":
+        holder = daemon.claim_socket(sock)  # another daemon, starting up on the same socket
+    elif step == "bus lock held":
+        holder = BusLock.acquire(record.locks["bus"])  # another daemon on the same board
+    seen: list[dict[str, object]] = []
+    emit = Emitter(log=False)
+    emit.add_listener(seen.append)
+    try:
+        assert daemon._run(config, sock, emit) == exit_code
+    finally:
+        if holder is not None:
+            holder.release()
+    assert len(error_lines(capsys.readouterr().err)) == 1
+    assert record.opened == opened
+    closed = [what for what, _ in record.closes]
+    assert set(closed) == set(opened), record.closes  # everything opened was closed (the pipeline's own
+    # closes and the start-up's come both when the pipeline ran: each is idempotent)
+    for what, held in record.closes:
+        assert held["socket"], (what, held)  # the socket's lock is the last to go
+        if what == "bus":
+            assert held["bus"], held  # the board's lock outlives the bus
+    if opened == ["source"] and step != "bus lock held":
+        assert not record.closes[-1][1]["bus"]  # reverse order: the bus lock (taken after) went first
+    assert not _locked(record.locks["socket"]) and not _locked(record.locks["bus"])  # both free again
+    if record.bus is not None:
+        assert record.bus.outputs == [0] * 8 and record.bus.frames  # the board was written: relaxed
+    events = [r["event"] for r in seen]
+    assert "dac" not in events or events.index("bus_locked") < events.index("dac")
