@@ -2,7 +2,9 @@
 
 Every probe drives the real daemon (`handd run` / `handd replay` / `handd classify` / `handctl` in
 subprocesses, the simulated LTC2605) or, where a fault cannot be caused from outside (a stalled microphone, a
-bus that dies mid-run), the daemon's own `Pipeline` in this process with a hostile source or bus. The matrix:
+bus that dies mid-run), the daemon's own `Pipeline` in this process with a hostile source or bus, started
+through `handd run`'s own start-up (`handd.daemon.start_up`: the socket claimed, the board locked). The
+matrix:
 
 - control: 310-digit and other hostile values; a flood from one client with 8 stalled watchers and 16 idle
   sockets holding the house, `handctl status` latency and the daemon's memory through it, the records it
@@ -37,7 +39,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -673,24 +675,34 @@ def broken_logs(folder: Path) -> list[Probe]:
     return results
 
 
-# -- in-process probes: the daemon's own Pipeline with a hostile source or bus -----------------------------
+# -- in-process probes: the daemon's own start-up and Pipeline with a hostile source or bus ----------------
 
 
-def _pipeline(
-    config_path: Path, source: Any, bus: Any, emit: Any, sock: Path | None, clock: Any, live: bool = False
-) -> Any:
-    """The daemon's Pipeline as `handd run` builds it; ``live``: the guards on the monotonic clock (as `handd
-    run`), or on audio time (as `handd replay`), where the Pipeline has that choice."""
-    import dataclasses
+@contextlib.asynccontextmanager
+async def _daemon(
+    config_path: Path, source: Any, bus: Any, emit: Any, sock: Path, clock: Any, live: bool = False
+) -> AsyncIterator[asyncio.Task[int]]:
+    """The daemon's Pipeline started as `handd run` starts it (`handd.daemon.start_up`: the socket claimed,
+    the board's bus locked, with the hostile ``source`` and ``bus``), running as a task. ``live``: the guards
+    on the monotonic clock (as `handd run`), or on audio time (as `handd replay`).
 
+    A daemon already on ``sock`` refuses the probe (`socket_in_use`) instead of racing it. On the way out the
+    task is ended first (cancelled if it still runs: its relax runs), then the locks are released."""
     from handd.config import load_config
-    from handd.daemon import Pipeline
+    from handd.daemon import start_up
     from handd.ops.notify import Notifier
 
-    extra = {"live": live} if "live" in {f.name for f in dataclasses.fields(Pipeline)} else {}
-    return Pipeline(
-        load_config(config_path), source, bus, emit, Notifier.disabled(), sock, clock=clock, **extra
-    )
+    config = load_config(config_path)
+    with start_up(
+        config, sock, emit, clock, Notifier.disabled(), source=source, bus=bus, live=live
+    ) as pipeline:
+        task = asyncio.create_task(pipeline.run(), name="daemon")
+        try:
+            yield task
+        finally:
+            if not task.done():
+                task.cancel()
+            await asyncio.wait({task})
 
 
 class _StallingSource:
@@ -747,17 +759,16 @@ def _stall_run(
     trace: list[tuple[float, list[int]]] = []
 
     async def main() -> int:
-        pipeline = _pipeline(config, source, bus, emit, sock, clock, live=True)
-        task = asyncio.create_task(pipeline.run(), name="daemon")
-        await asyncio.to_thread(wait_until, sock.exists, 60)
-        await asyncio.sleep(0.5)
-        await asyncio.to_thread(ask, sock, {"op": "override", "pose": "zero"})
-        started = time.monotonic()
-        while time.monotonic() - started < 12.0:
-            trace.append((time.monotonic(), list(bus.outputs[:5])))
-            await asyncio.sleep(0.1)
-        source.close()
-        return int(await asyncio.wait_for(task, 30))
+        async with _daemon(config, source, bus, emit, sock, clock, live=True) as task:
+            await asyncio.to_thread(wait_until, sock.exists, 60)
+            await asyncio.sleep(0.5)
+            await asyncio.to_thread(ask, sock, {"op": "override", "pose": "zero"})
+            started = time.monotonic()
+            while time.monotonic() - started < 12.0:
+                trace.append((time.monotonic(), list(bus.outputs[:5])))
+                await asyncio.sleep(0.1)
+            source.close()
+            return int(await asyncio.wait_for(task, 30))
 
     code = asyncio.run(main())
     return trace, seen, source.stalled_at or time.monotonic(), code
@@ -860,11 +871,10 @@ def bus_failure(folder: Path) -> list[Probe]:
     sock = folder / "bus.sock"
 
     async def main() -> int:
-        pipeline = _pipeline(config, source, bus, emit, sock, clock)
-        task = asyncio.create_task(pipeline.run(), name="daemon")
-        await asyncio.to_thread(wait_until, sock.exists, 60)
-        await asyncio.to_thread(ask, sock, {"op": "override", "pose": "zero"})
-        return int(await asyncio.wait_for(task, 120))
+        async with _daemon(config, source, bus, emit, sock, clock) as task:
+            await asyncio.to_thread(wait_until, sock.exists, 60)
+            await asyncio.to_thread(ask, sock, {"op": "override", "pose": "zero"})
+            return int(await asyncio.wait_for(task, 120))
 
     code = asyncio.run(main())
     events = [str(r.get("event")) for r in seen]
