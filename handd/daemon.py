@@ -725,16 +725,32 @@ def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> 
         hardware=dataclasses.replace(config.hardware, driver="simulated"),
     )
     clock = AudioClock()
-    try:
-        source = open_source(config, emit)
-    except HanddError as error:
-        print(f"handd replay: {error}", file=sys.stderr)
-        return EXIT_CONFIG
-    bus = open_bus(config, clock.now, emit)
-    pipeline = Pipeline(
-        config, source, bus, emit, Notifier.disabled(), None, flush_each_chunk=True, clock=clock, live=False
-    )
-    exit_code = asyncio.run(pipeline.run())
+    with contextlib.ExitStack() as opened:  # as `start_up`: what was opened is closed, in reverse order
+        try:
+            source = open_source(config, emit)
+        except HanddError as error:
+            print(f"handd replay: {error}", file=sys.stderr)
+            return EXIT_CONFIG
+        opened.callback(source.close)
+        try:  # the simulated board's record file (hardware.simulated_record) may not open
+            bus = open_bus(config, clock.now, emit)
+        except HanddError as error:
+            emit({"event": "crash", **error.context()})
+            fatal("handd replay", str(error))
+            return EXIT_ERROR
+        opened.callback(bus.close)
+        pipeline = Pipeline(
+            config,
+            source,
+            bus,
+            emit,
+            Notifier.disabled(),
+            None,
+            flush_each_chunk=True,
+            clock=clock,
+            live=False,
+        )
+        exit_code = asyncio.run(pipeline.run())
     if pipeline.failure is not None:
         fatal("handd replay", pipeline.failure)
     return exit_code

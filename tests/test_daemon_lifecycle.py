@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import structlog
 from daemon_helpers import HANDD, MODEL, env, records
-from live_helpers import Daemon, dac_codes, error_lines, live_config, remove, short_dir
+from live_helpers import Daemon, dac_codes, error_lines, live_config, quiet_wav, remove, short_dir
 
 from handd import daemon
 from handd.config import Config, load_config
@@ -297,8 +297,8 @@ def _locked(path: Path) -> bool:
 class _Recorder:
     """What `handd run`'s start-up opened and closed, and which locks were held at each close."""
 
-    def __init__(self, sock: Path, config: Path) -> None:
-        self.locks = {"socket": socket_lock_path(sock), "bus": bus_lock_path(load_config(config), sock)}
+    def __init__(self, locks: dict[str, Path]) -> None:
+        self.locks = locks
         self.opened: list[str] = []
         self.closes: list[tuple[str, dict[str, bool]]] = []
         self.bus: FakeLTC2605 | None = None
@@ -344,15 +344,15 @@ class _RecordingBus:
 
 
 @pytest.fixture
-def recorded(monkeypatch: pytest.MonkeyPatch) -> Iterator[Callable[[Path, Path], _Recorder]]:
+def recorded(monkeypatch: pytest.MonkeyPatch) -> Iterator[Callable[[dict[str, Path]], _Recorder]]:
     """`daemon._run`'s source and bus wrapped to record their closes (the daemon's own start-up code, in
     this process); structlog's configuration as it was afterwards (`_run` configures it)."""
     saved = structlog.get_config()
     monkeypatch.delenv("INVOCATION_ID", raising=False)
     monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
 
-    def recorder(sock: Path, config: Path) -> _Recorder:
-        record = _Recorder(sock, config)
+    def recorder(locks: dict[str, Path]) -> _Recorder:
+        record = _Recorder(locks)
         real_source, real_bus = daemon.open_source, daemon.open_bus
 
         def open_source(config: Config, emit: Emitter) -> AudioSource:
@@ -400,12 +400,15 @@ START_UP_FAILURES = {
 
 @pytest.mark.parametrize("step", list(START_UP_FAILURES))
 def test_a_failed_start_up_step_releases_what_was_opened_in_reverse_order(
-    step: str, folder: Path, recorded: Callable[[Path, Path], _Recorder], capsys: pytest.CaptureFixture[str]
+    step: str,
+    folder: Path,
+    recorded: Callable[[dict[str, Path]], _Recorder],
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     sections, sock_name, exit_code, opened = START_UP_FAILURES[step]
     sock = _long_socket(folder) if sock_name == "long" else folder / sock_name
     config = live_config(folder, **sections)
-    record = recorded(sock, config)
+    record = recorded({"socket": socket_lock_path(sock), "bus": bus_lock_path(load_config(config), sock)})
     holder = None
     if step == "socket in use":
         holder = daemon.claim_socket(sock)  # another daemon, starting up on the same socket
@@ -435,3 +438,14 @@ def test_a_failed_start_up_step_releases_what_was_opened_in_reverse_order(
         assert record.bus.outputs == [0] * 8 and record.bus.frames  # the board was written: relaxed
     events = [r["event"] for r in seen]
     assert "dac" not in events or events.index("bus_locked") < events.index("dac")
+
+
+def test_a_replay_whose_board_will_not_open_closes_its_recording_and_says_why_in_one_line(
+    folder: Path, recorded: Callable[[dict[str, Path]], _Recorder], capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = live_config(folder, hardware={"driver": "simulated", "simulated_record": "/nonexistent/b.jsonl"})
+    record = recorded({})
+    assert daemon.main_replay(quiet_wav(folder), config) == 1
+    lines = error_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and lines[0].startswith("handd replay: ") and "/nonexistent/b.jsonl" in lines[0]
+    assert record.opened == ["source"] and [what for what, _ in record.closes] == ["source"]
