@@ -1,10 +1,10 @@
 """The daemon: capture -> trigger -> classifier -> decision -> hand, under one asyncio TaskGroup.
 
-Start-up order: make the control socket path this daemon's (`claim_socket`, a lock held until exit), take
-the board's bus lock, open the I2C bus and relax every channel, load and check the model, start the control
-socket, then tell systemd READY=1. Shutdown order (SIGTERM, SIGINT, end of a replay, any unhandled error,
-a stalled actuator loop): stop capture, relax every channel (deadline), close the bus, close the socket,
-release the locks, exit.
+Start-up order (`start_up`, then `Pipeline.run`): make the control socket path this daemon's (`claim_socket`,
+a lock held until exit), open the audio source, take the board's bus lock, open the I2C bus and relax every
+channel, load and check the model, start the control socket, then tell systemd READY=1. Shutdown order
+(SIGTERM, SIGINT, end of a replay, any unhandled error, a stalled actuator loop): stop capture, relax every
+channel (deadline), close the bus, close the socket, release the locks, exit.
 Pipeline time is audio time (`AudioClock`), so `handd replay` makes the same decisions as live operation.
 
 Safety time: in live operation (`handd run`; ``Pipeline.live``, the default) the hand's guards (slew,
@@ -622,9 +622,9 @@ def start_up(
     bus, release the bus lock, close the source, release the socket's lock. The pipeline's own `run` stops
     capture, relaxes every channel and closes the bus and the socket first; the closes here are the same
     idempotent calls, for a context that ends without the pipeline having run (nothing written to the
-    board then: the hand is as it was). The locks go last: nobody else may write to the board, or bind the
-    socket, before the final relax and the socket's removal. A killed daemon's locks go with it (the kernel
-    drops them).
+    board then: the hand is as it was). Each lock outlasts what it guards, the socket's lock everything:
+    nobody else may write to the board, or bind the socket, before the final relax and the socket's
+    removal. A killed daemon's locks go with it (the kernel drops them).
 
     ``source``, ``bus``: hostile ones for the fault bench (`bench.faults`), adopted as if opened here (closed
     on the way out); None: from the config, as `handd run` opens them. ``live``: `Pipeline.live`.
