@@ -19,7 +19,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import functools
 import os
+import re
 import signal
 import sys
 import time
@@ -33,11 +35,19 @@ from handd.config import DEFAULT_CONFIG, Config, load_config
 from handd.errors import BusLockError, ConfigError, ControlError, HanddError, ModelError
 from handd.hand import i2c_node
 from handd.hand.actuator import Actuator
-from handd.hand.buslock import BusLock, lock_path
+from handd.hand.buslock import RUNTIME_DIR, BusLock, lock_path
 from handd.hand.controller import Controller
 from handd.hand.facade import Hand
 from handd.hand.gestures import GestureMachine
-from handd.hand.ltc2605 import FakeLTC2605, I2CBus, SMBusI2C
+from handd.hand.ltc2605 import (
+    ALL,
+    DEVICE_ADDRESSES,
+    WRITE_UPDATE,
+    FakeLTC2605,
+    I2CBus,
+    SMBusI2C,
+    frame,
+)
 from handd.listen import capture
 from handd.listen.capture import AudioSource, PyAudioSource, StallingSource, WavSource
 from handd.listen.classifier import Classifier, Prediction
@@ -55,6 +65,7 @@ SAFETY_TICK_S = 0.05  # the guards step at 20 Hz on the monotonic clock in live 
 GUARD_STALE_S = 1.0  # the watchdog is not fed once the guard has not ticked for this long
 RELAX_LOCK_WAIT_S = 2.0
 EXIT_OK, EXIT_ERROR, EXIT_CONFIG = 0, 1, 2
+_LOCKED_BOARD = re.compile(r"i2c-(\d+)-0x([0-9a-f]{2})\.lock")  # `buslock.lock_name`'s real-board name
 
 
 class AudioClock:
@@ -756,7 +767,7 @@ def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> 
     return exit_code
 
 
-def main_relax(config_path: Path | None) -> int:
+def main_relax(config_path: Path | None, runtime_dir: Path = RUNTIME_DIR) -> int:
     """`handd relax`: every DAC channel to code 0 at once, without the daemon (systemd's ExecStopPost).
 
     Closes the gap when the daemon was killed without its own shutdown (SIGKILL by the watchdog, the OOM
@@ -764,33 +775,76 @@ def main_relax(config_path: Path | None) -> int:
     It takes the board's bus lock first (waiting up to `RELAX_LOCK_WAIT_S` for a dying daemon to let go):
     a board another live daemon drives is left alone, since relaxing it would drop that daemon's grip.
     A lock that cannot even be opened does not stop the relax: this is the last safety net.
-    """
-    from handd.errors import BusLockError
-    from handd.hand.ltc2605 import ALL, WRITE_UPDATE, frame
 
+    Nor does a config that no longer loads (edited since the daemon started: the daemon runs on the file it
+    read at start): the boards whose bus locks the daemon left in ``runtime_dir`` (`lock_name`, the real
+    board's lock without ``hardware.lock_dir``) are relaxed instead, each under its lock; the config error is
+    still said, in the same one stderr line. Without it a broken config kept the hand powered for good: the
+    restarted daemon refuses the same config before it touches the bus.
+    """
     logs.configure()
     emit = logs.Emitter()
-    lock: BusLock | None = None
     try:
         config = load_config(config_path or DEFAULT_CONFIG)
-        try:
-            lock = BusLock.acquire(bus_lock_path(config, Path(config.control.socket_path)), RELAX_LOCK_WAIT_S)
-        except BusLockError as error:
-            if error.held:
-                raise
-            emit({"event": "bus_lock_unavailable", **error.context()})
-        bus = open_bus(config, lambda: 0.0, emit)
-        try:
-            relax = frame(WRITE_UPDATE, ALL, 0)
-            bus.write_block(config.actuator.address, relax[0], relax[1:])
-        finally:
-            bus.close()
+    except ConfigError as error:
+        emit({"event": "config_error", **error.context()})
+        return _relax_locked_boards(runtime_dir, error, emit)
+    try:
+        _relax_board(
+            bus_lock_path(config, Path(config.control.socket_path)),
+            lambda: open_bus(config, lambda: 0.0, emit),
+            config.actuator.address,
+            emit,
+        )
     except HanddError as error:
         emit({"event": "relax_failed", **error.context()})
         fatal("handd relax", str(error))
         return EXIT_ERROR
+    emit({"event": "relaxed", "address": config.actuator.address})
+    return EXIT_OK
+
+
+def _relax_board(lock_file: Path, open_board: Callable[[], I2CBus], address: int, emit: logs.Emitter) -> None:
+    """One board's channels to 0 under its bus lock (`main_relax`); raises `HanddError` when it could not."""
+    lock: BusLock | None = None
+    try:
+        try:
+            lock = BusLock.acquire(lock_file, RELAX_LOCK_WAIT_S)
+        except BusLockError as error:
+            if error.held:
+                raise
+            emit({"event": "bus_lock_unavailable", **error.context()})
+        bus = open_board()
+        try:
+            relax = frame(WRITE_UPDATE, ALL, 0)
+            bus.write_block(address, relax[0], relax[1:])
+        finally:
+            bus.close()
     finally:
         if lock is not None:
             lock.release()
-    emit({"event": "relaxed", "address": config.actuator.address})
-    return EXIT_OK
+
+
+def _relax_locked_boards(runtime_dir: Path, problem: ConfigError, emit: logs.Emitter) -> int:
+    """`main_relax` without a config: every real board a daemon locked in ``runtime_dir``, relaxed."""
+    boards = []
+    for lock_file in sorted(runtime_dir.glob("i2c-*.lock")):
+        named = _LOCKED_BOARD.fullmatch(lock_file.name)
+        if named and int(named[2], 16) in DEVICE_ADDRESSES:
+            boards.append((lock_file, int(named[1]), int(named[2], 16)))
+    relaxed, failed = [], []
+    for lock_file, bus_number, address in boards:
+        try:
+            _relax_board(lock_file, functools.partial(SMBusI2C, bus_number, address), address, emit)
+        except HanddError as error:
+            emit({"event": "relax_failed", **error.context()})
+            failed.append(f"i2c-{bus_number} 0x{address:02x}: {error}")
+            continue
+        emit({"event": "relaxed", "bus": bus_number, "address": address, "lock": str(lock_file)})
+        relaxed.append(f"/dev/i2c-{bus_number} 0x{address:02x}")
+    if not boards:
+        fatal("handd relax", f"{problem}; no board's bus lock in {runtime_dir} to relax instead")
+        return EXIT_CONFIG
+    said = f"{problem}; relaxed the boards the daemon locked instead: {', '.join(relaxed) or 'none'}"
+    fatal("handd relax", said + (f"; failed: {'; '.join(failed)}" if failed else ""))
+    return EXIT_ERROR if failed else EXIT_OK

@@ -9,9 +9,11 @@ import subprocess
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
 from pathlib import Path
+from typing import Any, ClassVar
 
 import numpy as np
 import pytest
+import smbus2
 import structlog
 from daemon_helpers import HANDD, MODEL, env, records
 from live_helpers import Daemon, dac_codes, error_lines, live_config, quiet_wav, remove, short_dir
@@ -20,7 +22,7 @@ from handd import daemon
 from handd.config import Config, load_config
 from handd.daemon import AudioClock, Pipeline, bus_lock_path
 from handd.errors import BusLockError
-from handd.hand.buslock import BusLock, lock_path
+from handd.hand.buslock import BusLock, lock_name, lock_path
 from handd.hand.ltc2605 import FakeLTC2605, I2CBus
 from handd.listen.capture import AudioSource
 from handd.logs import Emitter
@@ -344,10 +346,19 @@ class _RecordingBus:
 
 
 @pytest.fixture
-def recorded(monkeypatch: pytest.MonkeyPatch) -> Iterator[Callable[[dict[str, Path]], _Recorder]]:
-    """`daemon._run`'s source and bus wrapped to record their closes (the daemon's own start-up code, in
-    this process); structlog's configuration as it was afterwards (`_run` configures it)."""
+def structlog_kept() -> Iterator[None]:
+    """structlog's configuration as it was after the test (the commands run here configure it)."""
     saved = structlog.get_config()
+    yield
+    structlog.configure(**saved)
+
+
+@pytest.fixture
+def recorded(
+    monkeypatch: pytest.MonkeyPatch, structlog_kept: None
+) -> Iterator[Callable[[dict[str, Path]], _Recorder]]:
+    """`daemon._run`'s source and bus wrapped to record their closes (the daemon's own start-up code, in
+    this process)."""
     monkeypatch.delenv("INVOCATION_ID", raising=False)
     monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
 
@@ -372,7 +383,6 @@ def recorded(monkeypatch: pytest.MonkeyPatch) -> Iterator[Callable[[dict[str, Pa
         return record
 
     yield recorder
-    structlog.configure(**saved)
 
 
 def _long_socket(folder: Path) -> Path:
@@ -449,3 +459,63 @@ def test_a_replay_whose_board_will_not_open_closes_its_recording_and_says_why_in
     lines = error_lines(capsys.readouterr().err)
     assert len(lines) == 1 and lines[0].startswith("handd replay: ") and "/nonexistent/b.jsonl" in lines[0]
     assert record.opened == ["source"] and [what for what, _ in record.closes] == ["source"]
+
+
+class _RecordingSMBus:
+    """Stands in for smbus2.SMBus (the library's class, not handd's code): records the raw messages."""
+
+    instances: ClassVar[list[_RecordingSMBus]] = []
+
+    def __init__(self, bus: int) -> None:
+        self.bus = bus
+        self.messages: list[tuple[int, bytes]] = []
+        self.closed = False
+        _RecordingSMBus.instances.append(self)
+
+    def i2c_rdwr(self, *messages: Any) -> None:
+        self.messages += [(m.addr, bytes(m)) for m in messages]
+
+    def close(self) -> None:
+        self.closed = True
+
+
+@pytest.mark.parametrize("case", ["killed daemon's lock", "a live daemon's lock", "no lock"])
+def test_relax_with_a_config_broken_since_start_relaxes_the_board_the_daemon_locked(
+    case: str,
+    folder: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+    structlog_kept: None,
+) -> None:
+    """ExecStopPost after a SIGKILL, with /etc/handd/handd.yaml edited (and broken) while the daemon drove
+    the hand: the config names no board, the bus lock the daemon left in the runtime directory does."""
+    monkeypatch.setattr(smbus2, "SMBus", _RecordingSMBus)
+    monkeypatch.setattr(_RecordingSMBus, "instances", [])
+    runtime = folder / "run"
+    runtime.mkdir()
+    (runtime / "simulated-i2c-1-0x41.lock").touch()  # a simulated board's: nothing to relax
+    (runtime / "i2c-1-0x73.lock").touch()  # the global address is never a board's
+    held = None
+    if case != "no lock":
+        BusLock.acquire(runtime / lock_name(7, 0x41)).release()  # the killed daemon's, left in place
+    if case == "a live daemon's lock":
+        held = BusLock.acquire(runtime / lock_name(7, 0x41))  # another daemon drives it: left alone
+    config = folder / "handd.yaml"
+    config.write_text("actuator:\n  adress: 0x41\n")
+    try:
+        code = daemon.main_relax(config, runtime)
+    finally:
+        if held is not None:
+            held.release()
+    lines = error_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and "actuator.adress" in lines[0], lines
+    written = [(bus.bus, message) for bus in _RecordingSMBus.instances for message in bus.messages]
+    if case == "killed daemon's lock":
+        assert code == 0
+        assert written == [(7, (0x41, bytes([0x3F, 0x00, 0x00])))]  # write-and-update all channels to 0
+        assert all(bus.closed for bus in _RecordingSMBus.instances)
+        assert "relaxed the boards the daemon locked instead: /dev/i2c-7 0x41" in lines[0]
+    elif case == "a live daemon's lock":
+        assert code == 1 and written == [] and "one daemon per board" in lines[0]
+    else:
+        assert code == 2 and written == [] and f"no board's bus lock in {runtime}" in lines[0]
