@@ -75,6 +75,11 @@ trigger:
   min_speech_s: 0.06
   # a sound this long is classified at once; the rest of it is ignored, s
   max_speech_s: 1.5
+  # the window also takes the audio that came in the same capture chunk after the utterance was declared
+  # over, up to this long: no latency (the daemon classifies once the whole chunk is in), and more of the
+  # word's end in the window (0.1: the whole rest of a 100 ms chunk; chosen on the validation streams,
+  # both beds: docs/MODEL.md, "The rest of the chunk"), s
+  chunk_rest_s: 0.1
 
 decision:
   # minimum confidence (top-1 probability) for a word to become a command, 0-1 (0.75 for the whisper model

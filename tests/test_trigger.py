@@ -242,6 +242,49 @@ def test_a_limited_wait_completes_the_window_on_time() -> None:
         assert w.start_t <= w.speech_start_t - s.pre_roll_s + 1e-6
 
 
+def _by_chunk(trigger: Trigger, audio: np.ndarray, chunk: int) -> list[tuple[int, Window]]:
+    """(index of the chunk whose `process` call returned it, window)."""
+    return [
+        (i // chunk, w)
+        for i in range(0, audio.shape[0], chunk)
+        for w in trigger.process(audio[i : i + chunk])
+    ]
+
+
+def test_the_rest_of_the_chunk_extends_the_window_without_delaying_it() -> None:
+    rng = np.random.default_rng(13)
+    bursts = [(1.0 + 1.5 * i, 8000 * voiced_burst(0.3 + 0.037 * i, rng)) for i in range(6)]
+    audio, _ = mix(_quiet_stream(10.5, rng), bursts)
+    chunk = 1600
+    plain = _by_chunk(Trigger(TriggerSettings()), audio, chunk)
+    rest = _by_chunk(Trigger(TriggerSettings(chunk_rest_s=0.1)), audio, chunk)
+    assert len(plain) == len(rest) == 6
+    later = 0
+    for (i, before), (j, after) in zip(plain, rest, strict=True):
+        assert j == i  # handed over by the same chunk: no latency added
+        chunk_end_t = (i + 1) * chunk / SR
+        assert after.end_t == pytest.approx(chunk_end_t) and after.decided_t == pytest.approx(chunk_end_t)
+        assert before.end_t == pytest.approx(before.decided_t) and before.end_t <= after.end_t + 1e-9
+        later += int(after.end_t > before.end_t + 1e-6)
+        start = round(after.start_t * SR)
+        assert np.array_equal(after.samples, audio[start : start + SR])  # the stream's audio, to its end
+        assert (after.speech_start_t, after.speech_end_t) == (before.speech_start_t, before.speech_end_t)
+    assert later >= 4  # the declarations fall at different frames of their chunks
+
+
+def test_the_rest_of_the_chunk_is_capped_and_needs_a_chunk_to_have_a_rest() -> None:
+    rng = np.random.default_rng(14)
+    audio, _ = mix(
+        _quiet_stream(6.0, rng), [(1.0, 8000 * voiced_burst(0.4, rng)), (3.2, 8000 * voiced_burst(0.3, rng))]
+    )
+    plain = [_fields(w) for w in run(Trigger(TriggerSettings()), audio, chunk=160)]
+    one_frame = [_fields(w) for w in run(Trigger(TriggerSettings(chunk_rest_s=0.1)), audio, chunk=160)]
+    assert one_frame == plain  # a chunk of one frame has no rest to take
+    s = TriggerSettings(chunk_rest_s=0.05)
+    for w in run(Trigger(s), audio, chunk=len(audio)):  # one chunk: the rest is capped at chunk_rest_s
+        assert w.end_t == pytest.approx(w.speech_end_t + s.hangover_frames * s.frame_ms / 1000 + 0.05)
+
+
 def test_centre_placement_keeps_the_pre_roll_and_the_end_for_short_words() -> None:
     rng = np.random.default_rng(4)
     s = TriggerSettings(pre_roll_s=0.1)
@@ -433,3 +476,7 @@ def test_the_installed_config_ships_silero_with_its_hangover_and_threshold() -> 
     assert config.trigger.vad == "silero" and config.trigger.hangover_frames == 6
     assert config.decision.threshold == 0.75
     assert TriggerSettings().vad == "energy" and TriggerSettings().hangover_frames == 12
+    # The rest of the capture chunk (issue 14, session 11): 1.0-1.5 points of recall at equal false
+    # movements on the validation streams, at no latency; off in the built-in defaults (the stage tests).
+    assert config.trigger.chunk_rest_s >= config.audio.capture.chunk_samples / 16000 - 0.01
+    assert TriggerSettings().chunk_rest_s == 0.0

@@ -78,7 +78,9 @@ LATENCY_PARTS = ("latency", "latency_audio", "chunk_wait", "compute", "compute_c
 """Per hit, from the true speech end (module docstring): ``latency`` = chunk end + compute wall (the
 headline), ``latency_audio`` = the frame that completed the window (the trigger's part), ``chunk_wait`` =
 the rest of its capture chunk, ``compute``/``compute_cpu`` = the classifier's wall / CPU time,
-``latency_cpu`` = chunk end + compute CPU (a core of its own)."""
+``latency_cpu`` = chunk end + compute CPU (a core of its own). With ``trigger.chunk_rest_s`` the window
+takes the rest of its chunk, so the chunk's wait moves into the trigger's part (and ``chunk_wait`` is 0):
+the sum, the latency, is the same."""
 Bed = Literal["pieces", "continuous"]
 BEDS: tuple[Bed, ...] = ("pieces", "continuous")
 Draw = Literal["speaker", "clip"]

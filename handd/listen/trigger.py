@@ -24,7 +24,11 @@ Per frame:
    it when the utterance fits; ``onset`` starts it ``pre_roll_s`` before the onset. The window may wait
    at most ``max_wait_s`` for audio after the utterance is declared over (0: it ends where the audio
    seen so far ends, so the classifier can run at once; the window is shifted earlier to fit).
-   Audio before the stream start is zeros.
+   With ``chunk_rest_s`` it also takes the audio that came in the same `process` call (the capture
+   chunk) after the declaration, up to that long: the daemon classifies once the whole chunk is in, so
+   that audio costs no latency, and a window cut at the chunk's end holds more of the word's end (a weak
+   final fricative the detector ended early). Only then do the windows depend on the chunking (a chunk of
+   one frame gives the windows of ``chunk_rest_s`` 0). Audio before the stream start is zeros.
 5. A word that ended below its peak (``release_below_peak_db``) while its sound goes on (a weak final
    fricative, a noisy room) leaves a tail: no new utterance starts until that sound is over, or for at most
    ``tail_max_s``, so noise that keeps fluctuating above the floor cannot make the trigger deaf.
@@ -121,6 +125,13 @@ class TriggerSettings:
         min=0.0,
         max=1.0,
     )
+    chunk_rest_s: float = setting(
+        0.0,
+        "audio after the utterance was declared over that the window may take from the same capture chunk "
+        "(no latency: the chunk is classified once it is all in), s",
+        min=0.0,
+        max=1.0,
+    )
 
     def check(self, key_path: str) -> None:
         prefix = f"{key_path}." if key_path else ""
@@ -200,12 +211,15 @@ class Trigger:
         history_s = (
             s.max_speech_s
             + s.pre_roll_s
-            + s.max_wait_s
+            + max(s.max_wait_s, s.chunk_rest_s)
             + self._window_s
             + (s.hangover_frames + s.onset_frames + 2) * self._frame_s
         )
         self._max_wait_samples = round(s.max_wait_s * SAMPLE_RATE)
-        self._waiting: list[tuple[int, _Utterance]] = []  # (window start sample, utterance), due in order
+        self._chunk_rest_samples = round(s.chunk_rest_s * SAMPLE_RATE)
+        self._waiting: list[tuple[int, int, _Utterance]] = []
+        """(window start sample, sample by which it must be out, utterance), in order: a window is out when
+        its last sample is seen, or at the end of the chunk once the second is reached (`chunk_rest_s`)."""
         self._ring = RingBuffer(math.ceil(history_s * SAMPLE_RATE) + window_samples, np.float64)
         self._frames_seen = 0
         self._warmup_frames = max(1, math.ceil(s.warmup_s / self._frame_s))
@@ -253,6 +267,7 @@ class Trigger:
         rest = x.shape[0] - whole
         self._pending[:rest] = x[whole:]
         self._pending_len = rest
+        self._release_due(windows)
         return windows
 
     # -- per frame ---------------------------------------------------------------------------------------
@@ -373,28 +388,39 @@ class Trigger:
         if not accepted:
             return
         utterance = _Utterance(self._speech_start, self._speech_end, reason, self._peak_db)
-        self._waiting.append((self._place(), utterance))
+        start_sample = self._place()
+        due = min(start_sample + self.window_samples, self.samples_seen + self._max_wait_samples)
+        self._waiting.append((start_sample, due, utterance))
         self._release_waiting(windows)
 
     def _release_waiting(self, windows: list[Window]) -> None:
         """Emit the placed windows whose last sample has now been seen."""
         while self._waiting and self._waiting[0][0] + self.window_samples <= self.samples_seen:
-            start_sample, u = self._waiting.pop(0)
-            windows.append(
-                Window(
-                    samples=self._read_window(start_sample),
-                    start_t=start_sample / SAMPLE_RATE,
-                    end_t=(start_sample + self.window_samples) / SAMPLE_RATE,
-                    speech_start_t=u.speech_start_t,
-                    speech_end_t=u.speech_end_t,
-                    decided_t=self.samples_seen / SAMPLE_RATE,
-                    reason=u.reason,
-                    peak_db=u.peak_db,
-                )
-            )
+            start_sample, _, u = self._waiting.pop(0)
+            windows.append(self._window(start_sample, u))
+
+    def _release_due(self, windows: list[Window]) -> None:
+        """At the end of a chunk: emit the windows that took the rest of it (`chunk_rest_s`) and need no
+        more, each ending at the last sample seen."""
+        while self._waiting and self._waiting[0][1] <= self.samples_seen:
+            _, _, u = self._waiting.pop(0)
+            windows.append(self._window(self.samples_seen - self.window_samples, u))
+
+    def _window(self, start_sample: int, u: _Utterance) -> Window:
+        return Window(
+            samples=self._read_window(start_sample),
+            start_t=start_sample / SAMPLE_RATE,
+            end_t=(start_sample + self.window_samples) / SAMPLE_RATE,
+            speech_start_t=u.speech_start_t,
+            speech_end_t=u.speech_end_t,
+            decided_t=self.samples_seen / SAMPLE_RATE,
+            reason=u.reason,
+            peak_db=u.peak_db,
+        )
 
     def _place(self) -> int:
-        """First sample of the window for the utterance just declared over (at `samples_seen`)."""
+        """First sample of the window for the utterance just declared over (at `samples_seen`), at the
+        latest it may end (the wait, or the rest of the chunk)."""
         s = self.settings
         onset_bound = self._speech_start - s.pre_roll_s  # latest start that keeps the pre-roll
         end_bound = self._speech_end - self._window_s  # earliest start that keeps the speech end
@@ -411,7 +437,8 @@ class Trigger:
             else:  # longer than the window: stay within the utterance
                 start = min(max(start, onset_bound), end_bound)
         start_sample = round(start * SAMPLE_RATE)
-        latest = self.samples_seen + self._max_wait_samples - self.window_samples
+        wait = max(self._max_wait_samples, self._chunk_rest_samples)
+        latest = self.samples_seen + wait - self.window_samples
         return min(start_sample, latest)
 
     def _read_window(self, start_sample: int) -> Float64Array:
