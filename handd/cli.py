@@ -276,6 +276,15 @@ def _parser() -> argparse.ArgumentParser:
         "the mean and the max; conv: the mean and max of a temporal convolution of the steps, kernel 3, "
         "64 channels, beside the mean and the max)",
     )
+    train.add_argument(
+        "--finetune-epochs",
+        type=_count,
+        default=None,
+        metavar="N",
+        help="whisper only: after the heads, train the encoder's last block and ln_post with them for N "
+        "epochs on that block's cached input, the best epoch on validation kept (default 2; 0: the "
+        "encoder stays frozen)",
+    )
     train.set_defaults(func=_train)
     return parser
 

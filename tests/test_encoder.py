@@ -82,3 +82,28 @@ def test_real_encoder_matches_ctranslate2() -> None:
     blob = encoder.convert(weights, 150, "float32")
     check = encoder.check_against_ct2(blob, path.parent, _mels())
     assert check["cosine_min"] >= 0.999, check
+
+
+@pytest.mark.parametrize("trainable", [False, True])
+def test_the_tail_on_the_input_of_its_blocks_is_the_whole_encoder(trainable: bool) -> None:
+    """`convert(upto=k)` gives the residual stream entering block k; `TailGraph` from k on (numpy constants
+    or `tf.Variable`s, as fine-tuning trains them) turns it into the encoder's output."""
+    tf = pytest.importorskip("tensorflow")
+    from handd.errors import TrainingError
+
+    weights = encoder.EncoderWeights.from_ct2(encoder.random_weights(width=16, heads=2, layers=3))
+    mels = _mels()[:2]
+    inputs = encoder.run_tflite(encoder.convert(weights, 150, "float32", upto=1), mels)
+    w = weights.variables
+    if trainable:
+        w = {name: tf.Variable(value) for name, value in w.items()}
+    tail = encoder.TailGraph(w, weights.heads, 75, 1, weights.layers)
+    for x, mel in zip(inputs, mels, strict=True):
+        reference = encoder.numpy_encoder(weights, mel)
+        assert x.shape == (75, 16) and encoder.cosine(x, reference) < 0.99
+        assert encoder.cosine(tail(tf.constant(x[None])).numpy()[0], reference) >= 0.99999
+    tuned = encoder.tail_variables(weights, 2)
+    assert tuned == sorted(n for n in w if n.startswith(("layer_2/", "layer_norm/")))
+    assert len(tuned) == 14
+    with pytest.raises(TrainingError, match="upto 4"):
+        encoder.convert(weights, 150, "float32", upto=4)

@@ -381,6 +381,72 @@ def test_exported_pooling_model_is_the_numpy_heads(tmp_path: Path, pooling: str)
     np.testing.assert_allclose(np.stack(embeddings), encoder.pooled(encoded), atol=1e-4)
 
 
+@pytest.mark.slow
+def test_the_exported_model_is_what_fine_tuning_kept(
+    toy: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The shipped graph holds fine-tuning's encoder (its tail), its heads and its unknown bias: fine-tuning
+    is spied on and its result moved (ln_post, one head's bias, the unknown bias), and the exported model's
+    embedding and scores are those of the moved result, computed in numpy."""
+    from handd.learn import finetune
+
+    weights_path = tmp_path / "model.bin"
+    encoder.write_ct2(weights_path, encoder.random_weights(width=16, heads=2, layers=2))
+    seen: dict[str, Any] = {}
+    real = finetune.finetune
+
+    def spy(weights: encoder.EncoderWeights, train: Any, *args: Any) -> finetune.Tuned:
+        seen["train_shape"] = train.x.shape
+        got = real(weights, train, *args)
+        variables = dict(got.weights.variables)
+        variables["layer_norm/gamma"] = variables["layer_norm/gamma"] * 1.7
+        heads = [head.copy() for head in got.heads]
+        heads[1].b2 = heads[1].b2 + np.linspace(-1, 1, len(LABELS)).astype(np.float32)
+        moved = finetune.Tuned(
+            encoder.EncoderWeights(variables, got.weights.heads), heads, 0.75, 1, got.history, got.tuned
+        )
+        seen["tuned"] = moved
+        return moved
+
+    monkeypatch.setattr(finetune, "finetune", spy)
+    out = tmp_path / "whisper.tflite"
+    settings = train_whisper.WhisperTrainSettings(
+        epochs=1, copies=1, noise_windows=4, half_word_windows=4, synth=False, processes=1, heads=2,
+        finetune_epochs=1,
+    )  # fmt: skip
+    sidecar = train_whisper.run(
+        toy, out, settings, tmp_path / "cache", augment_settings=RoomAugmentSettings(rooms=2),
+        weights_path=weights_path,
+    )  # fmt: skip
+    tuned: finetune.Tuned = seen["tuned"]
+    train_clips = sidecar["training_data"]["split"]["train"]["clips"]
+    assert seen["train_shape"] == (train_clips + 8, 75, 16)  # block 2's input of every training window
+    assert sidecar["finetune"]["kept_epoch"] == 1 and len(sidecar["finetune"]["epochs"]) == 2
+    assert sidecar["finetune"]["tuned_variables"] == encoder.tail_variables(tuned.weights, 1)
+    assert sidecar["training"]["unknown_bias"] == 0.75 and "fine-tuned" in sidecar["description"]
+    assert any(p.name.endswith("-upto1.tflite") for p in (tmp_path / "cache" / "whisper").iterdir())
+    model = Classifier.load(out)
+    clip = wavfile.one_second(wavfile.read(toy / "three" / "s1_0.wav"), model.window_samples)
+    encoded = encoder.numpy_encoder(tuned.weights, features.compute(clip, features.WHISPER))
+    pooled = encoder.pooled(encoded)
+    np.testing.assert_allclose(model.embed(clip), pooled, atol=2e-4)
+    logits = np.mean([head.logits(pooled[None])[0] for head in tuned.heads], axis=0)
+    logits[LABELS.index("unknown")] += 0.75
+    expected = np.exp(logits - logits.max())
+    scores = model.classify(clip).scores
+    np.testing.assert_allclose([scores[label] for label in LABELS], expected / expected.sum(), atol=2e-4)
+
+
+def test_fine_tuning_refuses_a_pooling_it_does_not_train(toy: Path, tmp_path: Path) -> None:
+    from handd.errors import TrainingError
+
+    settings = train_whisper.WhisperTrainSettings(pooling="conv")
+    with pytest.raises(TrainingError, match="--finetune-epochs 0"):
+        train_whisper.run(
+            toy, tmp_path / "w.tflite", settings, tmp_path / "cache", weights_path=tmp_path / "x"
+        )
+
+
 @pytest.mark.parametrize("pooling", ["mean+max", "attention", "attention+mean", "conv"])
 def test_fit_head_is_the_same_in_one_process_or_one_per_head(pooling: str) -> None:
     """The ensemble's heads are seeded by their index, not by the worker that trains them."""
@@ -400,7 +466,7 @@ def test_fit_head_is_the_same_in_one_process_or_one_per_head(pooling: str) -> No
         settings = train_whisper.WhisperTrainSettings(
             epochs=3, batch_size=64, hidden=8, heads=2, processes=processes, pooling=pooling
         )
-        head, history, bias = train_whisper.fit_head(train, val, settings, time.monotonic())
+        head, history, bias, _ = train_whisper.fit_head(train, val, settings, time.monotonic())
         assert len(history["loss"]) == 3 and head.get_layer("logits_1") is not None
         outputs.append((head.predict(val.x.astype(np.float32), verbose=0), bias))
     np.testing.assert_allclose(outputs[0][0], outputs[1][0], atol=1e-6)

@@ -13,7 +13,9 @@ TensorFlow ops:
 `numpy_encoder` is the same computation in numpy (the tests compare the two on tiny random weights, so the
 conversion is checked where neither the wheel nor ctranslate2 is installed); `ct2_encode` runs
 ``ctranslate2.models.Whisper.encode``, the reference the converted model is checked against
-(`check_against_ct2`: cosine >= 0.999 on real clips, docs/MODEL.md). `export` converts the encoder and a
+(`check_against_ct2`: cosine >= 0.999 on real clips, docs/MODEL.md). `TailGraph` is the last blocks and
+ln_post alone, on variables that may be trainable (`handd.learn.finetune` tunes them on the cached input of
+those blocks, ``encoder_graph(upto=...)``). `convert` converts the encoder and a
 trained head into one TFLite graph with two outputs: the class probabilities and the pooled encoder
 features (the embedding of `handd.listen.classifier.Classifier`).
 
@@ -25,7 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import struct
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -262,15 +264,19 @@ def pooled(encoded: F32) -> F32:
 # ------------------------------------------------------------------------------------------- tensorflow
 
 
-def encoder_graph(weights: EncoderWeights, frames: int) -> Callable[[Any], Any]:
-    """The encoder as TensorFlow ops: (batch, n_mels, frames) log-mel -> (batch, steps, width)."""
+def encoder_graph(weights: EncoderWeights, frames: int, upto: int | None = None) -> Callable[[Any], Any]:
+    """The encoder as TensorFlow ops: (batch, n_mels, frames) log-mel -> (batch, steps, width), the output
+    of ln_post; with ``upto``, the residual stream entering block ``upto`` instead (the blocks from ``upto``
+    on and ln_post left out: what `TailGraph` takes, the cached input of a fine-tuned tail)."""
     import tensorflow as tf
 
     w = weights.variables
-    width, heads = weights.width, weights.heads
-    head = width // heads
     steps = weights.steps(frames)
     positions = w["position_encodings/encodings"][:steps]
+    first = weights.layers if upto is None else upto
+    if not 0 <= first <= weights.layers:
+        raise TrainingError(f"upto {upto} is outside the encoder's {weights.layers} blocks")
+    tail = TailGraph(w, weights.heads, steps, first, weights.layers)
 
     def conv(x: Any, name: str, stride: int) -> Any:
         # PyTorch's padding 1 on both sides (TensorFlow's SAME would pad a stride-2 conv only at the end).
@@ -278,34 +284,79 @@ def encoder_graph(weights: EncoderWeights, frames: int) -> Callable[[Any], Any]:
         kernel = np.ascontiguousarray(np.transpose(w[f"{name}/weight"], (2, 1, 0)))
         return tf.nn.conv1d(x, kernel, stride=stride, padding="VALID") + w[f"{name}/bias"]
 
-    def norm(x: Any, name: str) -> Any:
-        mean = tf.reduce_mean(x, axis=-1, keepdims=True)
-        var = tf.reduce_mean(tf.square(x - mean), axis=-1, keepdims=True)
-        return (x - mean) * tf.math.rsqrt(var + LAYER_NORM_EPS) * w[f"{name}/gamma"] + w[f"{name}/beta"]
-
-    def dense(x: Any, name: str) -> Any:
-        return tf.matmul(x, np.ascontiguousarray(w[f"{name}/weight"].T)) + w[f"{name}/bias"]
-
-    def split_heads(x: Any) -> Any:
-        return tf.transpose(tf.reshape(x, (-1, steps, heads, head)), (0, 2, 1, 3))
-
     def run(mel: Any) -> Any:
         x = tf.transpose(mel, (0, 2, 1))
         x = tf.nn.gelu(conv(x, "conv1", 1), approximate=False)
         x = tf.nn.gelu(conv(x, "conv2", 2), approximate=False)
-        x = x + positions
-        for i in range(weights.layers):
-            p = f"layer_{i}/"
-            qkv = dense(norm(x, p + "self_attention/layer_norm"), p + "self_attention/linear_0")
-            q, k, v = (split_heads(part) for part in tf.split(qkv, 3, axis=-1))
-            attention = tf.nn.softmax(tf.matmul(q, k, transpose_b=True) * (head**-0.5), axis=-1)
-            mixed = tf.reshape(tf.transpose(tf.matmul(attention, v), (0, 2, 1, 3)), (-1, steps, width))
-            x = x + dense(mixed, p + "self_attention/linear_1")
-            h = tf.nn.gelu(dense(norm(x, p + "ffn/layer_norm"), p + "ffn/linear_0"), approximate=False)
-            x = x + dense(h, p + "ffn/linear_1")
-        return norm(x, "layer_norm")
+        x = tail.blocks(x + positions, range(first))
+        return x if upto is not None else tail(x)
 
     return run
+
+
+@dataclass(frozen=True)
+class TailGraph:
+    """Blocks ``start`` .. last and ln_post as TensorFlow ops on (batch, steps, width) residual streams, their
+    variables read from ``w`` (numpy arrays, taken as constants, or `tf.Variable`s, trained): `__call__` is
+    the tail, `blocks` any run of blocks."""
+
+    w: Mapping[str, Any]
+    heads: int
+    steps: int
+    start: int
+    layers: int
+
+    def __call__(self, x: Any) -> Any:
+        return self.norm(self.blocks(x, range(self.start, self.layers)), "layer_norm")
+
+    def norm(self, x: Any, name: str) -> Any:
+        import tensorflow as tf
+
+        mean = tf.reduce_mean(x, axis=-1, keepdims=True)
+        var = tf.reduce_mean(tf.square(x - mean), axis=-1, keepdims=True)
+        return (x - mean) * tf.math.rsqrt(var + LAYER_NORM_EPS) * self.w[f"{name}/gamma"] + self.w[
+            f"{name}/beta"
+        ]
+
+    def dense(self, x: Any, name: str) -> Any:
+        import tensorflow as tf
+
+        weight = self.w[f"{name}/weight"]  # stored (out, in), as CTranslate2 keeps it
+        if isinstance(weight, np.ndarray):
+            return tf.matmul(x, np.ascontiguousarray(weight.T)) + self.w[f"{name}/bias"]
+        return tf.matmul(x, weight, transpose_b=True) + self.w[f"{name}/bias"]
+
+    def blocks(self, x: Any, indices: range) -> Any:
+        import tensorflow as tf
+
+        width = int(x.shape[-1])
+        head = width // self.heads
+
+        def split_heads(t: Any) -> Any:
+            return tf.transpose(tf.reshape(t, (-1, self.steps, self.heads, head)), (0, 2, 1, 3))
+
+        for i in indices:
+            p = f"layer_{i}/"
+            qkv = self.dense(self.norm(x, p + "self_attention/layer_norm"), p + "self_attention/linear_0")
+            q, k, v = (split_heads(part) for part in tf.split(qkv, 3, axis=-1))
+            attention = tf.nn.softmax(tf.matmul(q, k, transpose_b=True) * (head**-0.5), axis=-1)
+            mixed = tf.reshape(tf.transpose(tf.matmul(attention, v), (0, 2, 1, 3)), (-1, self.steps, width))
+            x = x + self.dense(mixed, p + "self_attention/linear_1")
+            h = tf.nn.gelu(
+                self.dense(self.norm(x, p + "ffn/layer_norm"), p + "ffn/linear_0"), approximate=False
+            )
+            x = x + self.dense(h, p + "ffn/linear_1")
+        return x
+
+
+def tail_variables(weights: EncoderWeights, start: int) -> list[str]:
+    """Names of the variables of blocks ``start`` .. last and ln_post: what fine-tuning the tail changes."""
+    return sorted(
+        name
+        for name in weights.variables
+        if name.startswith("layer_norm/")
+        or (name.startswith("layer_") and int(name.split("/")[0].removeprefix("layer_")) >= start)
+    )
 
 
 def convert(
@@ -313,10 +364,12 @@ def convert(
     frames: int,
     quantization: Quantization = "float32",
     head: Any | None = None,
+    upto: int | None = None,
 ) -> bytes:
     """TFLite bytes of the encoder alone (output ``encoded``, (1, steps, width)) or, with a Keras ``head``
     (encoder features -> probabilities), of encoder and head in one graph with the outputs ``scores`` and
-    ``embedding`` (`pooled` encoder features).
+    ``embedding`` (`pooled` encoder features). With ``upto`` (and no head) ``encoded`` is the residual
+    stream entering block ``upto`` (`encoder_graph`).
 
     ``float16`` stores the weights as float16 (half the file, computed in float32); ``dynamic_int8`` stores
     them as int8 and quantizes activations on the fly (a quarter of the file, faster matrix products).
@@ -328,7 +381,9 @@ def convert(
 
     if quantization not in QUANTIZATIONS:
         raise TrainingError(f"quantization {quantization!r} is not one of {', '.join(QUANTIZATIONS)}")
-    encode = encoder_graph(weights, frames)
+    if upto is not None and head is not None:
+        raise TrainingError("a head takes the encoder's output, not the input of a block (upto)")
+    encode = encoder_graph(weights, frames, upto)
 
     class Model(tf.Module):  # type: ignore[misc]
         @tf.function(input_signature=[tf.TensorSpec((1, weights.n_mels, frames), tf.float32, name="feature")])  # type: ignore[untyped-decorator, misc, unused-ignore]

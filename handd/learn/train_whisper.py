@@ -98,6 +98,18 @@ class WhisperTrainSettings:
     attention_hidden: int = setting(64, "units of the attention pooling's scoring layer", min=1)
     conv_channels: int = setting(64, "output channels of the conv pooling's temporal convolution", min=1)
     conv_kernel: int = setting(3, "steps the conv pooling's temporal convolution spans", min=1)
+    finetune_epochs: int = setting(
+        2,
+        "epochs of training the encoder's last blocks and ln_post with the heads, after the heads"
+        " (`handd.learn.finetune`; the best epoch on validation kept, the frozen one included; 0: frozen)",
+        min=0,
+    )
+    finetune_blocks: int = setting(1, "how many of the encoder's last blocks fine-tuning trains", min=1)
+    finetune_learning_rate: float = setting(2e-5, "Adam's step size for the encoder's variables", min=0)
+    finetune_head_learning_rate: float = setting(
+        2e-4, "Adam's step size for the heads while fine-tuning", min=0
+    )
+    finetune_batch_size: int = setting(64, "windows per fine-tuning step", min=1)
 
 
 @dataclass
@@ -132,6 +144,11 @@ def main(args: Any) -> int:
         placed_half_word_windows=getattr(args, "placed_half_words", None) or 0,
         pooling=getattr(args, "pooling", None) or "mean+max",
         **({"epochs": args.epochs} if args.epochs else {}),
+        **(
+            {"finetune_epochs": args.finetune_epochs}
+            if getattr(args, "finetune_epochs", None) is not None
+            else {}
+        ),
     )
     try:
         run(args.data, args.out, settings, Path(args.cache), args.report)
@@ -158,6 +175,10 @@ def run(
         raise TrainingError(f"quantization {settings.quantization!r} is not one of {encoder.QUANTIZATIONS}")
     if settings.pooling not in POOLINGS:
         raise TrainingError(f"pooling {settings.pooling!r} is not one of {POOLINGS}")
+    if settings.finetune_epochs and settings.pooling != "mean+max":
+        raise TrainingError(
+            f"fine-tuning trains mean+max heads only, not {settings.pooling}: pass --finetune-epochs 0"
+        )
     if weights_path is None:
         weights_path, provenance = encoder.weights_source()
     else:
@@ -193,22 +214,22 @@ def run(
     context = _Context(encoder_path, augmenter, settings.seed, settings.processes)
     # Real speech first (validation, test, training), then the synthetic clips: one cache file each.
     sets: dict[str, EncodedSet] = {}
+    recipes: dict[str, tuple[Sequence[Clip], Mode, int]] = {}
+
+    def encode(name: str, clips: Sequence[Clip], mode: Mode, copies: int, keep_mels: bool = False) -> None:
+        recipes[name] = (clips, mode, copies)
+        sets[name] = encoded_set(clips, mode, copies, cache, context, augment_cfg, keep_mels)
+
     for name, clips in (("val", val_clips), ("test", test_clips)):
-        sets[name] = encoded_set(clips, "clean", 1, cache, context, augment_cfg, keep_mels=True)
+        encode(name, clips, "clean", 1, keep_mels=True)
         if noise:
-            sets[f"{name} noisy"] = encoded_set(
-                clips, "noisy", 1, cache, context, augment_cfg, keep_mels=True
-            )
+            encode(f"{name} noisy", clips, "noisy", 1, keep_mels=True)
     print(f"encoder features: {len(train_clips)} real training clips x {settings.copies}", flush=True)
-    sets["train"] = encoded_set(train_clips, "augmented", settings.copies, cache, context, augment_cfg)
+    encode("train", train_clips, "augmented", settings.copies)
     if settings.placed_copies:
         print(f"encoder features: {len(train_clips)} real training clips x {settings.placed_copies}, placed")
-        sets["train placed"] = encoded_set(
-            train_clips, "placed", settings.placed_copies, cache, context, augment_cfg
-        )
-    sets["noise_only"] = encoded_set(
-        [noise_anchor] * settings.noise_windows, "noise_only", 1, cache, context, augment_cfg
-    )
+        encode("train placed", train_clips, "placed", settings.placed_copies)
+    encode("noise_only", [noise_anchor] * settings.noise_windows, "noise_only", 1)
     synthetic: list[Clip] = []
     if settings.synth:
         synth_cfg = synth_settings or synth.SynthSettings(seed=settings.seed)
@@ -226,23 +247,19 @@ def run(
             synthetic += synth.synthesize(cache / "synth", near, words=NEAR_WORDS)
     if synthetic:
         print(f"encoder features: {len(synthetic)} synthetic training clips x {settings.copies}", flush=True)
-        sets["synthetic"] = encoded_set(synthetic, "augmented", settings.copies, cache, context, augment_cfg)
+        encode("synthetic", synthetic, "augmented", settings.copies)
         if settings.placed_copies:
-            sets["synthetic placed"] = encoded_set(
-                synthetic, "placed", settings.placed_copies, cache, context, augment_cfg
-            )
+            encode("synthetic placed", synthetic, "placed", settings.placed_copies)
     commands = [c for c in train_clips + synthetic if c.label != "unknown"]
     negatives_from = [commands[int(i)] for i in rng.integers(0, len(commands), settings.half_word_windows)]
     print(f"encoder features: {len(negatives_from)} half-word windows", flush=True)
-    sets["half_word"] = encoded_set(negatives_from, "half_word", 1, cache, context, augment_cfg)
+    encode("half_word", negatives_from, "half_word", 1)
     if settings.placed_half_word_windows:
         placed_from = [
             commands[int(i)] for i in rng.integers(0, len(commands), settings.placed_half_word_windows)
         ]
         print(f"encoder features: {len(placed_from)} half-word windows, placed", flush=True)
-        sets["placed_half_word"] = encoded_set(
-            placed_from, "placed_half_word", 1, cache, context, augment_cfg
-        )
+        encode("placed_half_word", placed_from, "placed_half_word", 1)
     print(f"encoder features ready in {(time.monotonic() - started) / 60:.1f} min", flush=True)
     training = (
         "train",
@@ -257,18 +274,34 @@ def run(
 
     if settings.calibrate_on not in ("clean", "clean+noisy"):
         raise TrainingError(f"calibrate_on {settings.calibrate_on!r} is not clean or clean+noisy")
-    choose_on = sets["val"]
-    if settings.calibrate_on == "clean+noisy" and "val noisy" in sets:
-        choose_on = _concat([sets["val"], sets["val noisy"]])
-    head, history, unknown_bias = fit_head(train_set, choose_on, settings, time.monotonic())
+    chosen_on = (
+        ["val", "val noisy"] if settings.calibrate_on == "clean+noisy" and "val noisy" in sets else ["val"]
+    )
+    choose_on = _concat([sets[k] for k in chosen_on])
+    head, history, unknown_bias, heads = fit_head(train_set, choose_on, settings, time.monotonic())
+    tuned = None
+    if settings.finetune_epochs:
+        tuned = _finetuned(
+            weights,
+            provenance,
+            heads,
+            [[recipes[k] for k in training if k in recipes], [recipes[k] for k in chosen_on]],
+            settings,
+            cache,
+            context,
+            augment_cfg,
+        )
+        weights, unknown_bias = tuned.weights, tuned.unknown_bias
+        head = build_head(train_set.x.shape[1], train_set.x.shape[2], settings.hidden, len(tuned.heads))
+        set_head_weights(head, tuned.heads, unknown_bias)
     out.parent.mkdir(parents=True, exist_ok=True)
-    head_path = cache / "whisper" / f"head-{out.stem}-seed{settings.seed}.keras"
-    head.save(head_path)  # to export other quantizations without training again
     blob = encoder.convert(weights, frames, settings.quantization, head=head)  # type: ignore[arg-type]
     partial = out.with_suffix(".part")
     partial.write_bytes(blob)
     partial.replace(out)
-    sidecar = _sidecar(out, settings, augment_cfg, provenance, dataset, synthetic, train_set, unknown_bias)
+    sidecar = _sidecar(
+        out, settings, augment_cfg, provenance, dataset, synthetic, train_set, unknown_bias, tuned
+    )
     sidecar["training"]["epochs_run"] = len(history["loss"])
     write_sidecar(out, sidecar)
     Classifier.load(out)  # refuses a model its sidecar disagrees with, before the scoring
@@ -297,6 +330,39 @@ def run(
     print(text, flush=True)
     print(f"handd train: {out} in {sidecar['training']['minutes']} min", flush=True)
     return sidecar
+
+
+def _finetuned(
+    weights: encoder.EncoderWeights,
+    provenance: dict[str, Any],
+    heads: list[DenseHead],
+    recipes: list[list[tuple[Sequence[Clip], Mode, int]]],
+    settings: WhisperTrainSettings,
+    cache: Path,
+    context: _Context,
+    augment_cfg: RoomAugmentSettings,
+) -> Any:
+    """`finetune.finetune` of the last blocks on their cached input: the same windows as the training and
+    validation sets (``recipes``: the training sets', then the validation sets'), through the blocks before
+    (`encoder.convert` with ``upto``, its own cache entries)."""
+    from handd.learn import finetune
+
+    start = weights.layers - settings.finetune_blocks
+    if start < 0:
+        raise TrainingError(f"finetune_blocks {settings.finetune_blocks}: the encoder has {weights.layers}")
+    frames = PARAMS.shape[1]
+    path = cache / "whisper" / f"encoder-{provenance['sha256'][:16]}-{frames}-upto{start}.tflite"
+    if not path.is_file():
+        print(f"converting the encoder up to block {start + 1} to {path}", flush=True)
+        path.with_suffix(".part").write_bytes(encoder.convert(weights, frames, "float32", upto=start))
+        path.with_suffix(".part").replace(path)
+    upto = _Context(path, context.augmenter, context.seed, context.processes)
+    print(f"fine-tuning: the input of block {start + 1} for the same windows (cached)", flush=True)
+    train, val = (
+        _concat([encoded_set(clips, mode, copies, cache, upto, augment_cfg) for clips, mode, copies in part])
+        for part in recipes
+    )
+    return finetune.finetune(weights, train, _sample_weights(train.y, settings), val, heads, settings)
 
 
 _SCORER: Classifier | None = None
@@ -825,6 +891,13 @@ def _class_weights(y: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
     return np.asarray(weights[y], np.float32)
 
 
+def _sample_weights(y: npt.NDArray[np.int64], settings: WhisperTrainSettings) -> npt.NDArray[np.float32]:
+    """The training loss's weight of each window: `_class_weights`, the unknowns' times ``unknown_weight``."""
+    weights = _class_weights(y)
+    weights[y == LABELS.index("unknown")] *= settings.unknown_weight
+    return weights
+
+
 def balanced_with(
     weights: npt.NDArray[np.float64], y: npt.NDArray[np.int64], predicted: npt.NDArray[np.int64]
 ) -> tuple[float, float]:
@@ -929,21 +1002,21 @@ def _fit_one_head(index: int) -> tuple[DenseHead, dict[str, list[float]]]:
 
 def fit_head(
     train_set: EncodedSet, val_set: EncodedSet, settings: WhisperTrainSettings, started: float
-) -> tuple[Any, dict[str, list[float]], float]:
+) -> tuple[Any, dict[str, list[float]], float, list[DenseHead]]:
     """Train ``settings.heads`` heads (seeds ``seed``, ``seed + 1``, ...); keep each one's epoch best at
     calibrated speaker-balanced accuracy on ``val_set`` (the clean validation windows, or clean and noisy
     together); average their logits and choose the unknown bias for the average on ``val_set``; write it
     into each head's last layer. Returns (the Keras ensemble head, per-epoch history averaged over the
-    heads, unknown bias)."""
+    heads, unknown bias, the numpy heads)."""
     global _HEAD_JOB
     # mean+max pools once (an epoch is then a second of arithmetic); attention and conv heads pool the
     # steps themselves, every epoch (75 times the data).
     pools_once = settings.pooling == "mean+max"
     x = pool_all(train_set.x) if pools_once else train_set.x
     val_x = pool_all(val_set.x) if pools_once else val_set.x
-    weights = _class_weights(train_set.y)
-    weights[train_set.y == LABELS.index("unknown")] *= settings.unknown_weight
-    _HEAD_JOB = _HeadJob(x, train_set.y, weights, val_x, val_set, settings, started)
+    _HEAD_JOB = _HeadJob(
+        x, train_set.y, _sample_weights(train_set.y, settings), val_x, val_set, settings, started
+    )
     indices = list(range(settings.heads))
     if settings.heads > 1 and settings.processes > 1:
         import multiprocessing
@@ -982,7 +1055,7 @@ def fit_head(
     set_head_weights(shipped, kept, bias)
     length = min(len(h["loss"]) for h in histories)
     history = {k: [float(np.mean([h[k][i] for h in histories])) for i in range(length)] for k in histories[0]}
-    return shipped, history, bias
+    return shipped, history, bias, kept
 
 
 def set_head_weights(shipped: Any, heads: Sequence[DenseHead], unknown_bias: float) -> None:
@@ -1013,13 +1086,21 @@ def _sidecar(
     synthetic: list[Clip],
     train_set: EncodedSet,
     unknown_bias: float,
+    tuned: Any = None,
 ) -> dict[str, Any]:
+    encoder_words = "pretrained, frozen"
+    if tuned is not None and tuned.epoch:
+        blocks = settings.finetune_blocks
+        encoder_words = (
+            f"pretrained; its last {'block' if blocks == 1 else f'{blocks} blocks'} and ln_post"
+            f" fine-tuned with the heads ({tuned.epoch} epoch{'s' if tuned.epoch > 1 else ''})"
+        )
     side: dict[str, Any] = {
         "format": SIDECAR_FORMAT,
         "handd_version": __version__,
         "architecture": "whisper",
         "description": (
-            f"Whisper tiny.en encoder (pretrained, frozen) + {_POOLING_WORDS[settings.pooling]} +"
+            f"Whisper tiny.en encoder ({encoder_words}) + {_POOLING_WORDS[settings.pooling]} +"
             f" {settings.heads} dense heads (logits averaged)"
         ),
         "labels": list(LABELS),
@@ -1034,6 +1115,17 @@ def _sidecar(
         "seed": settings.seed,
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "training": {**asdict(settings), "unknown_bias": unknown_bias, "augment": asdict(augment_cfg)},
+        "finetune": None
+        if tuned is None
+        else {
+            "kept_epoch": tuned.epoch,
+            "epochs": tuned.history,
+            "tuned_variables": tuned.tuned if tuned.epoch else [],
+            "what": (
+                "the source weights (provenance) with these encoder variables replaced by their fine-tuned"
+                " values; epoch 0 is the frozen encoder"
+            ),
+        },
         "training_data": {
             "folder": Path(dataset.root).name,
             "sources": sorted({clip.source for clip in dataset.clips}),
