@@ -188,7 +188,10 @@ def test_the_pooling_reaches_the_settings_from_the_command_line(
         assert cli.main(["train", "data", "--arch", "whisper", "--pooling", pooling]) == 0
         assert seen[-1].pooling == pooling
     assert cli.main(["train", "data", "--arch", "whisper"]) == 0
-    assert seen[-1].pooling == "mean+max"
+    assert seen[-1].pooling == "mean+max" and seen[-1].finetune_epochs == 2
+    for epochs in (0, 3):
+        assert cli.main(["train", "data", "--arch", "whisper", "--finetune-epochs", str(epochs)]) == 0
+        assert seen[-1].finetune_epochs == epochs
     with pytest.raises(SystemExit):
         cli.main(["train", "data", "--arch", "whisper", "--pooling", "lstm"])
     assert "invalid choice: 'lstm'" in capsys.readouterr().err
@@ -425,6 +428,8 @@ def test_the_exported_model_is_what_fine_tuning_kept(
     assert sidecar["finetune"]["tuned_variables"] == encoder.tail_variables(tuned.weights, 1)
     assert sidecar["training"]["unknown_bias"] == 0.75 and "fine-tuned" in sidecar["description"]
     assert any(p.name.endswith("-upto1.tflite") for p in (tmp_path / "cache" / "whisper").iterdir())
+    summary = (tmp_path / "whisper-report" / "summary.md").read_text()
+    assert "## Training" in summary and "| 1 |" in summary and "| yes |" in summary
     model = Classifier.load(out)
     clip = wavfile.one_second(wavfile.read(toy / "three" / "s1_0.wav"), model.window_samples)
     encoded = encoder.numpy_encoder(tuned.weights, features.compute(clip, features.WHISPER))

@@ -357,6 +357,8 @@ class Report:
     title: str
     results: list[Result] = field(default_factory=list)
     history: dict[str, list[float]] | None = None
+    notes: list[str] = field(default_factory=list)
+    """Markdown lines of a "Training" section after the figures (e.g. what fine-tuning kept)."""
 
     def add(
         self,
@@ -470,6 +472,8 @@ class Report:
                 + " | ".join(_pct(recall[k]) if k in recall else "-" for k in LABELS)
                 + " |"
             )
+        if self.notes:
+            lines += ["", "## Training", "", *self.notes]
         return "\n".join(lines) + "\n"
 
     def write(self, folder: Path) -> str:

@@ -326,6 +326,8 @@ def run(
     write_sidecar(out, sidecar)
     folder = report_dir or out.parent / f"{out.stem}-report"
     report.history = history
+    if tuned is not None:
+        report.notes = finetune_notes(sidecar["finetune"], settings)
     text = report.write(folder)
     print(text, flush=True)
     print(f"handd train: {out} in {sidecar['training']['minutes']} min", flush=True)
@@ -1141,6 +1143,32 @@ def _sidecar(
     }
     side.update(_tensor_entries(out))
     return side
+
+
+def finetune_notes(finetune: dict[str, Any], settings: WhisperTrainSettings) -> list[str]:
+    """The report's lines on fine-tuning: each epoch's calibrated validation figures, and the one kept."""
+    chosen = "clean and noisy" if settings.calibrate_on == "clean+noisy" else "clean"
+    lines = [
+        f"Fine-tuning (`handd.learn.finetune`): the encoder's last {settings.finetune_blocks} block(s) and"
+        f" ln_post trained with the {settings.heads} heads; each epoch's unknown bias chosen on the validation"
+        f" speakers' {chosen} windows for at most {100 * settings.unknown_accepted_target:g} % unknown"
+        f" accepted at {settings.threshold:g}, speaker-balanced; epoch 0 is the frozen encoder.",
+        "",
+        "| epoch | training loss | validation balanced accuracy | unknown accepted | unknown bias | kept |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in finetune["epochs"]:
+        loss = f"{row['loss']:.4f}" if "loss" in row else "-"
+        lines.append(
+            f"| {row['epoch']} | {loss} | {_percent(row['balanced_accuracy'])} |"
+            f" {_percent(row['unknown_accepted'])} | {row['bias']:.2f} |"
+            f" {'yes' if row['epoch'] == finetune['kept_epoch'] else ''} |"
+        )
+    return lines
+
+
+def _percent(value: float) -> str:
+    return f"{100 * value:.1f} %"
 
 
 _POOLING_WORDS = {
