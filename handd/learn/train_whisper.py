@@ -1151,8 +1151,9 @@ def finetune_notes(finetune: dict[str, Any], settings: WhisperTrainSettings) -> 
     lines = [
         f"Fine-tuning (`handd.learn.finetune`): the encoder's last {settings.finetune_blocks} block(s) and"
         f" ln_post trained with the {settings.heads} heads; each epoch's unknown bias chosen on the"
-        f" validation speakers' {chosen} windows for at most {100 * settings.unknown_accepted_target:g} % unknown"
-        f" accepted at {settings.threshold:g}, speaker-balanced; epoch 0 is the frozen encoder.",
+        f" validation speakers' {chosen} windows for at most"
+        f" {100 * settings.unknown_accepted_target:g} % unknown accepted at {settings.threshold:g},"
+        " speaker-balanced; epoch 0 is the frozen encoder.",
         "",
         "| epoch | training loss | validation balanced accuracy | unknown accepted | unknown bias | kept |",
         "|---|---|---|---|---|---|",
