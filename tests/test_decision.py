@@ -120,3 +120,27 @@ def test_properties_over_random_streams(events: list[tuple[str, float, float]]) 
         if last_accepted is not None and now - last_accepted < 1.0:
             assert accepted.word == "off"  # only the safety word passes within the refractory time
         last_accepted = now
+
+
+def test_a_second_look_is_asked_only_for_a_confidence_rejection_near_the_threshold() -> None:
+    decider = Decider(DecisionSettings(threshold=0.75, second_look_from=0.5))
+    near, far = scores("off", 0.6), scores("off", 0.4)
+    decider.decide(near, now=1.0)
+    assert decider.last_reason == "below_threshold" and decider.wants_second_look(near)
+    decider.decide(far, now=3.0)
+    assert not decider.wants_second_look(far)
+    unsure = scores("unknown", 0.5, "two", 0.45)  # unknown on top, a command close behind
+    decider.decide(unsure, now=4.0)
+    assert decider.last_reason == "unknown" and not decider.wants_second_look(unsure)
+    lenient = Decider(DecisionSettings(threshold=0.75, second_look_from=0.4))
+    lenient.decide(unsure, now=4.0)
+    assert lenient.wants_second_look(unsure)
+    accepted = scores("two", 0.9)
+    decider.decide(accepted, now=5.0)
+    assert not decider.wants_second_look(accepted)  # accepted: nothing to look at again
+    late = scores("three", 0.8)
+    decider.decide(late, now=5.5)
+    assert decider.last_reason == "refractory" and not decider.wants_second_look(late)
+    off = Decider(DecisionSettings(threshold=0.75))  # second_look_from null: never
+    off.decide(near, now=1.0)
+    assert not off.wants_second_look(near)

@@ -4,6 +4,7 @@ window placement, latency in audio time, min/max speech, settings errors."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -283,6 +284,33 @@ def test_the_rest_of_the_chunk_is_capped_and_needs_a_chunk_to_have_a_rest() -> N
     s = TriggerSettings(chunk_rest_s=0.05)
     for w in run(Trigger(s), audio, chunk=len(audio)):  # one chunk: the rest is capped at chunk_rest_s
         assert w.end_t == pytest.approx(w.speech_end_t + s.hangover_frames * s.frame_ms / 1000 + 0.05)
+
+
+def test_a_second_look_is_the_same_utterance_on_later_audio() -> None:
+    rng = np.random.default_rng(15)
+    bursts = [(1.0, 8000 * voiced_burst(0.4, rng)), (3.5, 8000 * voiced_burst(0.3, rng))]
+    audio, _ = mix(_quiet_stream(6.0, rng), bursts)
+    chunk = 1600
+    trigger = Trigger(TriggerSettings(second_look_s=0.3, chunk_rest_s=0.1))
+    out: list[tuple[int, Window]] = []
+    for i in range(0, audio.shape[0], chunk):
+        for w in trigger.process(audio[i : i + chunk]):
+            out.append((i // chunk, w))
+            if w.second_look:
+                assert not trigger.look_again(w)  # one second look per utterance
+            elif len(out) == 1:
+                assert trigger.look_again(w)
+    firsts = [(i, w) for i, w in out if not w.second_look]
+    seconds = [(i, w) for i, w in out if w.second_look]
+    assert len(firsts) == 2 and len(seconds) == 1
+    (i_first, first), (i_second, second) = firsts[0], seconds[0]
+    assert (second.speech_start_t, second.speech_end_t) == (first.speech_start_t, first.speech_end_t)
+    due = round((first.speech_end_t + 0.3) * SR)
+    assert i_second == math.ceil(due / chunk) - 1 > i_first  # out with the chunk that holds that audio
+    assert second.end_t == pytest.approx((i_second + 1) * chunk / SR) and second.decided_t == second.end_t
+    start = round(second.start_t * SR)
+    assert np.array_equal(second.samples, audio[start : start + SR])
+    assert not Trigger(TriggerSettings()).look_again(first)  # second_look_s 0: never
 
 
 def test_centre_placement_keeps_the_pre_roll_and_the_end_for_short_words() -> None:

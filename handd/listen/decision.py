@@ -25,6 +25,10 @@ Pure and synchronous, on audio time (``now`` in stream seconds). Rules, in the o
    (`Decider.needs_voice`), so the speaker encoder runs only for the windows between the two. The bar
    turns away other speakers' near-words ("forward" heard as "four") that the wearer's enrollment cannot,
    at the price of a share of their real commands (docs/ENROLL.md).
+7. A window rejected only for its confidence whose best command reached ``second_look_from`` may be
+   classified again on more audio (`Decider.wants_second_look`; the daemon asks the trigger for the
+   window ending ``trigger.second_look_s`` after the speech end), and that window is decided like any
+   other: a word close to its threshold gets a later look at its end, at that wait's latency.
 """
 
 from __future__ import annotations
@@ -83,6 +87,13 @@ class DecisionSettings:
         False,
         "accept commands only in the enrolled wearer's voice (needs an enrollment with a voice profile; "
         "without a usable one every command is rejected)",
+    )
+    second_look_from: float | None = setting(
+        None,
+        "a window rejected with its best command at or above this (but below its threshold) is classified "
+        "again on more audio (trigger.second_look_s), and that window decides (0-1; null: never)",
+        min=0.0,
+        max=1.0,
     )
     other_voice_threshold: float | None = setting(
         0.99,
@@ -177,6 +188,18 @@ class Decider:
     def last_reason(self) -> str | None:
         """Why the latest window was rejected (None when it was accepted or nothing was decided yet)."""
         return self.last.reason if isinstance(self.last, Rejected) else None
+
+    def wants_second_look(self, scores: Mapping[str, float]) -> bool:
+        """Whether the window just decided (`last`) should be classified again on more audio: it was
+        rejected only for its confidence (below the threshold, or `unknown` on top, or the margin) while its
+        best command reached ``second_look_from``. Never after a refractory or a voice rejection."""
+        low = self.settings.second_look_from
+        if low is None or not isinstance(self.last, Rejected):
+            return False
+        if self.last.reason not in ("below_threshold", "unknown", "margin"):
+            return False
+        commands = [float(v) for label, v in scores.items() if label != self.settings.unknown_label]
+        return bool(commands) and max(commands) >= low
 
     def needs_voice(self, scores: Mapping[str, float]) -> bool:
         """Whether the decision of ``scores`` depends on whose voice it is, so the speaker encoder must run

@@ -125,6 +125,13 @@ class TriggerSettings:
         min=0.0,
         max=1.0,
     )
+    second_look_s: float = setting(
+        0.0,
+        "a window the decision finds close to its threshold is classified again ending this long after the "
+        "speech end (`Trigger.look_again`; it waits for that audio), s (0: never)",
+        min=0.0,
+        max=1.0,
+    )
     chunk_rest_s: float = setting(
         0.0,
         "audio after the utterance was declared over that the window may take from the same capture chunk "
@@ -171,6 +178,8 @@ class Window:
     reason: Literal["end", "max_speech"]
     peak_db: float
     """Loudest frame of the utterance above the noise floor, dB (a rough SNR)."""
+    second_look: bool = False
+    """The utterance's second window (`Trigger.look_again`), not its first."""
 
 
 @dataclass(frozen=True)
@@ -179,6 +188,7 @@ class _Utterance:
     speech_end_t: float
     reason: Literal["end", "max_speech"]
     peak_db: float
+    second_look: bool = False
 
 
 class Trigger:
@@ -211,7 +221,7 @@ class Trigger:
         history_s = (
             s.max_speech_s
             + s.pre_roll_s
-            + max(s.max_wait_s, s.chunk_rest_s)
+            + max(s.max_wait_s, s.chunk_rest_s, s.second_look_s + s.chunk_rest_s)
             + self._window_s
             + (s.hangover_frames + s.onset_frames + 2) * self._frame_s
         )
@@ -393,6 +403,24 @@ class Trigger:
         self._waiting.append((start_sample, due, utterance))
         self._release_waiting(windows)
 
+    def look_again(self, window: Window) -> bool:
+        """Classify ``window``'s utterance once more, in a window ending ``second_look_s`` after its speech
+        end (and the rest of that chunk): `process` returns it, flagged `Window.second_look`, once that
+        audio is in. For a decision close to its threshold: the classifier hears more of the word's end, at
+        the latency of that wait for this utterance only. False (nothing scheduled) when ``second_look_s``
+        is 0, for a second look itself, or when that window would end before ``window`` does."""
+        s = self.settings
+        if s.second_look_s <= 0.0 or window.second_look:
+            return False
+        due = round((window.speech_end_t + s.second_look_s) * SAMPLE_RATE)
+        if due <= round(window.end_t * SAMPLE_RATE):
+            return False
+        u = _Utterance(window.speech_start_t, window.speech_end_t, window.reason, window.peak_db, True)
+        start_sample = due + self._chunk_rest_samples - self.window_samples
+        self._waiting.append((start_sample, due, u))
+        self._waiting.sort(key=lambda entry: entry[1])
+        return True
+
     def _release_waiting(self, windows: list[Window]) -> None:
         """Emit the placed windows whose last sample has now been seen."""
         while self._waiting and self._waiting[0][0] + self.window_samples <= self.samples_seen:
@@ -403,8 +431,8 @@ class Trigger:
         """At the end of a chunk: emit the windows that took the rest of it (`chunk_rest_s`) and need no
         more, each ending at the last sample seen."""
         while self._waiting and self._waiting[0][1] <= self.samples_seen:
-            _, _, u = self._waiting.pop(0)
-            windows.append(self._window(self.samples_seen - self.window_samples, u))
+            start_sample, _, u = self._waiting.pop(0)
+            windows.append(self._window(min(start_sample, self.samples_seen - self.window_samples), u))
 
     def _window(self, start_sample: int, u: _Utterance) -> Window:
         return Window(
@@ -416,6 +444,7 @@ class Trigger:
             decided_t=self.samples_seen / SAMPLE_RATE,
             reason=u.reason,
             peak_db=u.peak_db,
+            second_look=u.second_look,
         )
 
     def _place(self) -> int:
