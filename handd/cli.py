@@ -281,8 +281,8 @@ def _parser() -> argparse.ArgumentParser:
         type=_count,
         default=None,
         metavar="N",
-        help="whisper only: after the heads, train the encoder's last block and ln_post with them for N "
-        "epochs on that block's cached input, the best epoch on validation kept (default 2; 0: the "
+        help="whisper only: after the heads, train the encoder's last two blocks and ln_post with them for N "
+        "epochs on those blocks' cached input, the best epoch on validation kept (default 2; 0: the "
         "encoder stays frozen)",
     )
     train.set_defaults(func=_train)

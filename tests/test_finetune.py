@@ -46,6 +46,7 @@ def _run(rate: float, epochs: int = 3) -> tuple[encoder.EncoderWeights, finetune
         finetune_learning_rate=rate,
         finetune_head_learning_rate=rate,
         finetune_batch_size=32,
+        finetune_blocks=1,
         unknown_accepted_target=1.0,
         dropout=0.0,
     )

@@ -73,7 +73,7 @@ def test_whisper_training_end_to_end(toy: Path, tmp_path: Path) -> None:
     out = tmp_path / "whisper.tflite"
     settings = train_whisper.WhisperTrainSettings(
         epochs=2, copies=1, noise_windows=4, half_word_windows=4, synth=False, processes=1, heads=2,
-        mixup=0.4, placed_copies=1, placed_half_word_windows=3,
+        mixup=0.4, placed_copies=1, placed_half_word_windows=3, finetune_blocks=1,
     )  # fmt: skip
     augment = RoomAugmentSettings(rooms=2)
     sidecar = train_whisper.run(
@@ -415,7 +415,7 @@ def test_the_exported_model_is_what_fine_tuning_kept(
     out = tmp_path / "whisper.tflite"
     settings = train_whisper.WhisperTrainSettings(
         epochs=1, copies=1, noise_windows=4, half_word_windows=4, synth=False, processes=1, heads=2,
-        finetune_epochs=1,
+        finetune_epochs=1, finetune_blocks=1,
     )  # fmt: skip
     sidecar = train_whisper.run(
         toy, out, settings, tmp_path / "cache", augment_settings=RoomAugmentSettings(rooms=2),
@@ -450,6 +450,18 @@ def test_fine_tuning_refuses_a_pooling_it_does_not_train(toy: Path, tmp_path: Pa
         train_whisper.run(
             toy, tmp_path / "w.tflite", settings, tmp_path / "cache", weights_path=tmp_path / "x"
         )
+    # More blocks than the encoder has: said before any feature is computed.
+    weights = tmp_path / "model.bin"
+    encoder.write_ct2(weights, encoder.random_weights(width=8, heads=2, layers=1))
+    with pytest.raises(TrainingError, match="finetune_blocks 2: the encoder has 1 blocks"):
+        train_whisper.run(
+            toy,
+            tmp_path / "w.tflite",
+            train_whisper.WhisperTrainSettings(),
+            tmp_path / "cache",
+            weights_path=weights,
+        )
+    assert not (tmp_path / "cache").exists()
 
 
 @pytest.mark.parametrize("pooling", ["mean+max", "attention", "attention+mean", "conv"])

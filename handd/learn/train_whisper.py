@@ -104,7 +104,7 @@ class WhisperTrainSettings:
         " (`handd.learn.finetune`; the best epoch on validation kept, the frozen one included; 0: frozen)",
         min=0,
     )
-    finetune_blocks: int = setting(1, "how many of the encoder's last blocks fine-tuning trains", min=1)
+    finetune_blocks: int = setting(2, "how many of the encoder's last blocks fine-tuning trains", min=1)
     finetune_learning_rate: float = setting(2e-5, "Adam's step size for the encoder's variables", min=0)
     finetune_head_learning_rate: float = setting(
         2e-4, "Adam's step size for the heads while fine-tuning", min=0
@@ -184,6 +184,10 @@ def run(
     else:
         provenance = {"file": str(weights_path), "sha256": sha256_of(weights_path), "licence": "test"}
     weights = encoder.EncoderWeights.from_ct2(encoder.read_ct2(weights_path))
+    if settings.finetune_epochs and settings.finetune_blocks > weights.layers:
+        raise TrainingError(
+            f"finetune_blocks {settings.finetune_blocks}: the encoder has {weights.layers} blocks"
+        )
     frames = PARAMS.shape[1]
     encoder_path = cache / "whisper" / f"encoder-{provenance['sha256'][:16]}-{frames}.tflite"
     if not encoder_path.is_file():
@@ -350,8 +354,6 @@ def _finetuned(
     from handd.learn import finetune
 
     start = weights.layers - settings.finetune_blocks
-    if start < 0:
-        raise TrainingError(f"finetune_blocks {settings.finetune_blocks}: the encoder has {weights.layers}")
     frames = PARAMS.shape[1]
     path = cache / "whisper" / f"encoder-{provenance['sha256'][:16]}-{frames}-upto{start}.tflite"
     if not path.is_file():
