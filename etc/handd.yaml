@@ -80,11 +80,17 @@ trigger:
   # word's end in the window (0.1: the whole rest of a 100 ms chunk; chosen on the validation streams,
   # both beds: docs/MODEL.md, "The rest of the chunk"), s
   chunk_rest_s: 0.1
+  # a window the decision finds close to its threshold (decision.second_look_from) is classified once more,
+  # ending this long after the speech end: only those words wait for it (docs/MODEL.md), s (0: never)
+  second_look_s: 0.3
 
 decision:
-  # minimum confidence (top-1 probability) for a word to become a command, 0-1 (0.75 for the whisper model
-  # with silero: at 0.7 the validation streams had 8 false movements per hour, at 0.75 3)
-  threshold: 0.75
+  # minimum confidence (top-1 probability) for a word to become a command, 0-1 (0.85 for the whisper model
+  # with silero and the second look below; 0.75 without it: docs/MODEL.md)
+  threshold: 0.85
+  # a window rejected with its best command at or above this (below the threshold) gets the trigger's
+  # second look (trigger.second_look_s), which then decides; null: never
+  second_look_from: 0.5
   # per-word thresholds replacing `threshold`, for example {zero: 0.8} (quote on and off: {'off': 0.5});
   # a word the model does not know is an error
   word_thresholds: {}

@@ -222,7 +222,8 @@ class Pipeline:
             self._last_audio_wall = time.monotonic()
             wearer.chunk(chunk, self.clock.now())
             for window in trigger.process(chunk):
-                await self._recognize(window, model, wearer, decider, hand)
+                if await self._recognize(window, model, wearer, decider, hand):
+                    trigger.look_again(window)
             if wearer.finished:
                 await asyncio.to_thread(wearer.finish, self.clock.now())
             if not self.live:  # live: the guard task ticks the hand on the monotonic clock
@@ -235,7 +236,9 @@ class Pipeline:
 
     async def _recognize(
         self, window: Window, model: Classifier, wearer: Wearer, decider: Decider, hand: Hand
-    ) -> None:
+    ) -> bool:
+        """Classify, decide and act on one window; True when the decision asks for a second look at its
+        utterance on more audio (`Decider.wants_second_look`)."""
         started = time.perf_counter()
         prediction, compute_cpu_s = await asyncio.to_thread(_timed_classify, model, window.samples)
         now = window.decided_t  # the audio time the window was complete, not the end of its chunk
@@ -248,7 +251,7 @@ class Pipeline:
             prediction,
             now,
         ):
-            return  # a guided enrollment's take: it never reaches the hand
+            return False  # a guided enrollment's take: it never reaches the hand
         scores = wearer.adapt(prediction)
         decider.owner_only = wearer.owner_only
         decider.wearer_voice = wearer.has_voice_profile
@@ -280,6 +283,9 @@ class Pipeline:
             record.update(adapted_label=best, adapted_confidence=round(float(scores[best]), 4))
         if voice is not None:
             record["voice_match"] = round(voice[0], 4)
+        look_again = not window.second_look and decider.wants_second_look(scores)
+        if window.second_look:
+            record["second_look"] = True
         if isinstance(outcome, Accepted):
             result = hand.command(outcome.word, outcome.confidence, now)
             record.update(word=outcome.word, gesture=result.reason, pose=list(hand.pose))
@@ -293,6 +299,7 @@ class Pipeline:
         record["codes"] = list(hand.controller.status().get("codes", []))
         self.emit(record)
         self.notifier.status(f"state {hand.gestures.state}; last {record.get('word') or '-'}")
+        return look_again
 
     async def _guard(self, hand: Hand, safety_now: Callable[[], float]) -> None:
         """Live: step the hand on the monotonic clock, and fault it while no audio arrives (stall_s)."""

@@ -502,7 +502,10 @@ def test_the_installed_config_ships_silero_with_its_hangover_and_threshold() -> 
     # model"); the built-in defaults stay the kws model's energy trigger, which the tests above assume.
     config = load_config(Path(__file__).resolve().parent.parent / "etc" / "handd.yaml")
     assert config.trigger.vad == "silero" and config.trigger.hangover_frames == 6
-    assert config.decision.threshold == 0.75
+    assert config.decision.threshold == 0.85
+    # The second look (trigger.second_look_s, decision.second_look_from) with the daemon's wiring.
+    assert config.trigger.second_look_s == 0.3 and config.decision.second_look_from == 0.5
+    assert TriggerSettings().second_look_s == 0.0
     assert TriggerSettings().vad == "energy" and TriggerSettings().hangover_frames == 12
     # The rest of the capture chunk (issue 14, session 11): 1.0-1.5 points of recall at equal false
     # movements on the validation streams, at no latency; off in the built-in defaults (the stage tests).
