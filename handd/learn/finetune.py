@@ -18,14 +18,14 @@ After every epoch the heads' averaged logits on the validation windows get their
 calibrated speaker-balanced accuracy is kept; epoch 0, the frozen encoder, competes too, so fine-tuning
 never ships a model that validates worse than the frozen one.
 
-Measured (docs/MODEL.md, "Five heads on one fine-tuned block"): test 95.3 % / 1.7 % against 91.9 % / 1.6 %
-frozen; the Speech Commands test speakers 94.0 % against 89.3 %.
+Measured (docs/MODEL.md, "Five heads on one fine-tuned block"; speaker-balanced at 0.7, the shipped two
+blocks): validation clean + noisy 97.0 % / 0.8 % unknown accepted against 94.6 % / 0.9 % frozen; test
+95.2 % / 2.1 % against 91.9 % / 1.7 %; the Speech Commands test speakers 93.8 % against 89.3 %.
 """
 
 from __future__ import annotations
 
 import os
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -168,7 +168,9 @@ def finetune(
             break
         order = rng.permutation(len(train.y))
         losses: list[float] = []
-        progress = _Progress(int(np.ceil(len(order) / size)), f"fine-tuning epoch {epoch}")
+        progress = train_whisper._progress(
+            int(np.ceil(len(order) / size)), f"batches of fine-tuning epoch {epoch}", "batch"
+        )
         for begin in range(0, len(order), size):
             batch = np.sort(order[begin : begin + size])  # sorted: reads a memory map in order
             losses.append(
@@ -180,8 +182,8 @@ def finetune(
                     )
                 )
             )
-            progress.advance()
-        progress.close()
+            progress(len(losses))
+        progress(None)
         judge(epoch, float(np.mean(losses)))
     assert kept is not None
     epoch, bias, tuned, tuned_heads = kept
@@ -194,27 +196,3 @@ def finetune(
         history,
         names,
     )
-
-
-class _Progress:
-    """A tqdm bar over batches on a TTY, with its ETA; quiet otherwise (a line at the end)."""
-
-    def __init__(self, total: int, what: str) -> None:
-        self.total, self.what, self.started = total, what, time.monotonic()
-        self.bar: Any = None
-        if sys.stderr.isatty():
-            try:
-                from tqdm import tqdm
-
-                self.bar = tqdm(total=total, desc=what, unit="batch", leave=False)
-            except ImportError:
-                self.bar = None
-
-    def advance(self) -> None:
-        if self.bar is not None:
-            self.bar.update(1)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-        print(f"  {self.total} batches of {self.what} in {time.monotonic() - self.started:.0f} s", flush=True)

@@ -30,7 +30,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -44,6 +44,9 @@ from handd.learn.train import write_sidecar
 from handd.listen import features, wavfile
 from handd.listen.classifier import LABELS, SIDECAR_FORMAT, Classifier, sha256_of
 from handd.settings import setting
+
+if TYPE_CHECKING:
+    from handd.learn import finetune
 
 NEAR_WORDS: tuple[str, ...] = ("often", "of", "won", "to", "tree", "for", "fife", "hero", "own")
 """Words that sound like a command (issue 14): synthesized again, ``near_word_clips`` each."""
@@ -347,11 +350,11 @@ def _finetuned(
     cache: Path,
     context: _Context,
     augment_cfg: RoomAugmentSettings,
-) -> Any:
+) -> finetune.Tuned:
     """`finetune.finetune` of the last blocks on their cached input: the same windows as the training and
     validation sets (``recipes``: the training sets', then the validation sets'), through the blocks before
     (`encoder.convert` with ``upto``, its own cache entries)."""
-    from handd.learn import finetune
+    from handd.learn import finetune  # TensorFlow: imported when fine-tuning runs
 
     start = weights.layers - settings.finetune_blocks
     frames = PARAMS.shape[1]
@@ -466,15 +469,16 @@ def encoded_set(
     return EncodedSet(x, y, sources, speakers, mels if keep_mels else None)
 
 
-def _progress(total: int, what: str) -> Any:
-    """A tqdm bar on a TTY; quiet otherwise (a line at the end)."""
+def _progress(total: int, what: str, unit: str = "clip") -> Any:
+    """A tqdm bar on a TTY, with its ETA; quiet otherwise (a line at the end). Returns ``update(done)``,
+    ``update(None)`` at the end."""
     started = time.monotonic()
     bar = None
     if sys.stderr.isatty():
         try:
             from tqdm import tqdm
 
-            bar = tqdm(total=total, desc=what, unit="clip", leave=False)
+            bar = tqdm(total=total, desc=what, unit=unit, leave=False)
         except ImportError:
             bar = None
     last = [0]
@@ -1090,7 +1094,7 @@ def _sidecar(
     synthetic: list[Clip],
     train_set: EncodedSet,
     unknown_bias: float,
-    tuned: Any = None,
+    tuned: finetune.Tuned | None = None,
 ) -> dict[str, Any]:
     encoder_words = "pretrained, frozen"
     if tuned is not None and tuned.epoch:
