@@ -4,7 +4,8 @@ Start-up order (`start_up`, then `Pipeline.run`): make the control socket path t
 a lock held until exit), open the audio source, take the board's bus lock, open the I2C bus and relax every
 channel, load and check the model, start the control socket, then tell systemd READY=1. Shutdown order
 (SIGTERM, SIGINT, end of a replay, any unhandled error, a stalled actuator loop): stop capture, relax every
-channel (deadline), close the bus, close the socket, release the locks, exit.
+channel (deadline), close the bus, close the socket, release the locks, exit. A relax that fails is said
+(`Pipeline._relax_at_shutdown`) and the steps after it still run.
 Pipeline time is audio time (`AudioClock`), so `handd replay` makes the same decisions as live operation.
 
 Safety time: in live operation (`handd run`; ``Pipeline.live``, the default) the hand's guards (slew,
@@ -130,6 +131,7 @@ class Pipeline:
         )
         server: ControlServer | None = None
         exit_code = EXIT_OK
+        crashed: list[BaseException] = []  # reported as `crash` records already
         try:
             relaxed = await actuator.start()  # every channel relaxed before anything else
             try:
@@ -191,18 +193,15 @@ class Pipeline:
             pass
         except* Exception as group_error:
             for failure in group_error.exceptions:
-                emit({"event": "crash", **_describe(failure)})
-            first = group_error.exceptions[0]
-            self.failure = str(first) if isinstance(first, HanddError) else _one_line(first)
+                self._crash(failure, crashed)
             exit_code = EXIT_ERROR
         finally:
             with contextlib.suppress(Exception):  # nothing on the way to the relax may stop it
                 self.notifier.stopping()
             with contextlib.suppress(Exception):
                 self.source.close()
-            if hand is not None and any(hand.pose):
-                hand.relax("shutdown")
-            await actuator.relax_and_close(RELAX_DEADLINE_S)
+            if not await self._relax_at_shutdown(hand, actuator, crashed):
+                exit_code = exit_code or EXIT_ERROR
             if server is not None:
                 await server.close()
             emit.flush_summaries(force=True)
@@ -210,6 +209,73 @@ class Pipeline:
                 loop.remove_signal_handler(signum)
             emit({"event": "stopped", "exit_code": exit_code, "audio_t": round(clock.now(), 3)})
         return exit_code
+
+    async def _relax_at_shutdown(
+        self, hand: Hand | None, actuator: Actuator, crashed: list[BaseException]
+    ) -> bool:
+        """Shutdown's relax, best effort and reported; True when every channel is at 0 and nothing failed.
+
+        The hand's ``shutdown`` record, then every channel to 0 and the bus closed
+        (`Actuator.relax_and_close`, which retries a failing bus until the deadline: the actuator's
+        failing-bus path of the whole run).
+        Neither step may stop the other or what follows in `run` (the socket's close, the `stopped` record,
+        the exit code): an error either raises is a ``crash`` record, as in the run (once: the actuator
+        task's own relax raises the same error), and a relax that did not reach the board is a
+        ``relax_failed`` record, as `main_relax` says it, and part of the one stderr line (`failure`).
+        """
+        ok = True
+        try:
+            if hand is not None and any(hand.pose):
+                hand.relax("shutdown")
+        except Exception as error:
+            self._crash(error, crashed)
+            ok = False
+        raised: Exception | None = None
+        try:
+            relaxed = await actuator.relax_and_close(RELAX_DEADLINE_S)
+        except Exception as error:
+            self._crash(error, crashed)
+            relaxed, raised = False, error
+        if not relaxed:
+            self._relax_failed(actuator, raised)
+        return ok and relaxed
+
+    def _relax_failed(self, actuator: Actuator, raised: Exception | None) -> None:
+        """The one record and line of a shutdown relax that did not reach the board (docs/RELIABILITY.md, "A
+        dead I2C bus": the LTC2605 keeps driving its last codes)."""
+        address = actuator.settings.address
+        failures = int(actuator.status()["consecutive_failures"])
+        if raised is not None:
+            why = ""  # the crash record says why (and the line too, when it was the first failure)
+        elif failures:
+            why = f" ({failures} failed writes in a row)"
+        else:
+            why = " (a write still unfinished at the relax deadline)"
+        message = (
+            f"i2c: the shutdown relax did not reach the DAC board at 0x{address:02x}{why}; "
+            "the fingers may still be driven"
+        )
+        self.emit(
+            {
+                "event": "relax_failed",
+                "error": "i2c_error" if raised is None else type(raised).__name__,
+                "message": message,
+                "address": address,
+                "consecutive_failures": failures,
+                "audio_t": round(self.clock.now(), 3),
+            }
+        )
+        self.failure = message if self.failure is None else f"{self.failure}; {message}"
+
+    def _crash(self, error: BaseException, crashed: list[BaseException]) -> None:
+        """An error nothing handled: one ``crash`` record (with the traceback) per error, however many
+        steps it reached, and the run's failure line when it is the first."""
+        if any(error is seen for seen in crashed):
+            return
+        crashed.append(error)
+        self.emit({"event": "crash", **_describe(error)})
+        if self.failure is None:
+            self.failure = str(error) if isinstance(error, HanddError) else _one_line(error)
 
     async def _listen(
         self, model: Classifier, wearer: Wearer, hand: Hand, actuator: Actuator, stop: asyncio.Event
