@@ -727,11 +727,11 @@ def start_up(
         yield Pipeline(config, opened_source, opened_bus, emit, notifier, socket_path, clock=clock, live=live)
 
 
-def _report_log_errors(emit: logs.Emitter) -> None:
+def _report_log_errors(emit: logs.Emitter, prog: str = "handd") -> None:
     """After the relax: say that the log lost records (stdout full or gone), once, on stderr."""
     if emit.log_errors:
         logs.quiet_broken_stdout()
-        fatal("handd", f"{emit.log_errors} log records could not be written ({emit.last_log_error})")
+        fatal(prog, f"{emit.log_errors} log records could not be written ({emit.last_log_error})")
 
 
 def claim_socket(path: Path) -> BusLock:
@@ -792,15 +792,31 @@ def bus_lock_path(config: Config, socket_path: Path | None) -> Path:
 
 
 def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> int:
-    """`handd replay`: the whole pipeline over a recording with the simulated hand; JSON on stdout."""
+    """`handd replay`: the whole pipeline over a recording with the simulated hand; JSON on stdout.
+
+    Every error ends with one line on stderr and a record on stdout, as `main_run`'s do: 2 for a config, a
+    recording or a model that cannot be used (each named), 1 for anything else (a board that will not open,
+    an error in the run). An error nothing here expected is a ``crash`` record with its traceback and
+    ``internal error: Type: message (while <step>)``, the step naming the file it was working on.
+    """
     logs.configure(json_output=True)
     emit = logs.Emitter()
     try:
-        config = load_config(config_path)
-    except ConfigError as error:
-        emit({"event": "config_error", **error.context()})
-        print(f"handd replay: {error}", file=sys.stderr)
-        return EXIT_CONFIG
+        return _replay(wav, config_path, realtime, emit)
+    except Exception as error:  # a bug outside the pipeline: one line here, the details in the record
+        emit({"event": "crash", **_describe(error)})
+        fatal("handd replay", " ".join([_one_line(error), *getattr(error, "__notes__", ())]))
+        return EXIT_ERROR
+
+
+def _replay(wav: Path, config_path: Path | None, realtime: bool, emit: logs.Emitter) -> int:
+    with _while(f"reading the config {config_path}"):
+        try:
+            config = load_config(config_path)
+        except ConfigError as error:
+            emit({"event": "config_error", **error.context()})
+            fatal("handd replay", str(error))
+            return EXIT_CONFIG
     config = dataclasses.replace(
         config,
         audio=dataclasses.replace(
@@ -809,19 +825,23 @@ def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> 
         hardware=dataclasses.replace(config.hardware, driver="simulated"),
     )
     clock = AudioClock()
+    record = config.hardware.simulated_record
     with contextlib.ExitStack() as opened:  # as `start_up`: what was opened is closed, in reverse order
-        try:
-            source = open_source(config, emit)
-        except HanddError as error:
-            print(f"handd replay: {error}", file=sys.stderr)
-            return EXIT_CONFIG
+        with _while(f"opening the recording {wav}"):
+            try:
+                source = open_source(config, emit)
+            except HanddError as error:
+                emit({"event": error.code, **error.context()})
+                fatal("handd replay", str(error))
+                return EXIT_CONFIG
         opened.callback(source.close)
-        try:  # the simulated board's record file (hardware.simulated_record) may not open
-            bus = open_bus(config, clock.now, emit)
-        except HanddError as error:
-            emit({"event": "crash", **error.context()})
-            fatal("handd replay", str(error))
-            return EXIT_ERROR
+        with _while(f"opening the simulated board's record {record!r}" if record else "opening the board"):
+            try:  # the simulated board's record file (hardware.simulated_record) may not open
+                bus = open_bus(config, clock.now, emit)
+            except HanddError as error:
+                emit({"event": "crash", **error.context()})
+                fatal("handd replay", str(error))
+                return EXIT_ERROR
         opened.callback(bus.close)
         pipeline = Pipeline(
             config,
@@ -837,7 +857,20 @@ def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> 
         exit_code = asyncio.run(pipeline.run())
     if pipeline.failure is not None:
         fatal("handd replay", pipeline.failure)
+    _report_log_errors(emit, "handd replay")
     return exit_code
+
+
+@contextlib.contextmanager
+def _while(step: str) -> Iterator[None]:
+    """An error the step did not expect (not a `HanddError`) says which step it came from, the file named
+    (`BaseException.add_note`), so that `main_replay`'s one line tells the user which file to look at."""
+    try:
+        yield
+    except Exception as error:
+        if not isinstance(error, HanddError):
+            error.add_note(f"(while {step})")
+        raise
 
 
 def main_relax(config_path: Path | None, runtime_dir: Path = RUNTIME_DIR) -> int:
