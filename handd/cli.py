@@ -57,6 +57,11 @@ LEVER_NAMES = (
 the two alike)."""
 
 
+NO_DECISION = "not applied: scores only (handd replay applies threshold, other-voice bar, owner-only)"
+"""`handd classify --enrollment`'s word on its ``label``: the adapted top label, not what the hand would do
+(the daemon's decision needs its config, the trigger's window and the stream: `handd replay` has them)."""
+
+
 def _count(text: str) -> int:
     """An argparse type: a whole number, 0 or more."""
     try:
@@ -122,7 +127,11 @@ def _parser() -> argparse.ArgumentParser:
     classify.add_argument("wavs", type=Path, nargs="+", metavar="WAV")
     classify.add_argument("--model", type=Path, default=None)
     classify.add_argument(
-        "--enrollment", type=Path, default=None, help="apply this enrollment (handd enroll, handctl enroll)"
+        "--enrollment",
+        type=Path,
+        default=None,
+        help="adapt the scores to this enrollment (handd enroll, handctl enroll) and match the voice; no "
+        "decision: handd replay applies the threshold, the other-voice bar and owner-only",
     )
     classify.add_argument("--speaker-model", type=Path, default=None, help="for the enrollment's voice match")
     classify.set_defaults(func=_classify)
@@ -384,7 +393,9 @@ def _classify(args: argparse.Namespace) -> int:
                 vector = prediction.embedding if speaker is None else speaker.embed(samples)
                 match = voice.match(vector)
                 record["voice_match"] = round(match, 4)
+                record["voice_threshold"] = voice.threshold
                 record["owner"] = match >= voice.threshold
+            record["decision"] = NO_DECISION
         print(json.dumps(record), flush=True)
     return 1 if failures else 0
 
