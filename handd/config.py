@@ -151,6 +151,8 @@ def load_config(path: str | Path | None) -> Config:
         text = p.read_text()
     except OSError as error:
         raise ConfigError("", f"cannot read config file {p}: {error.strerror}") from error
+    except UnicodeDecodeError as error:  # a binary file, or one saved in another encoding
+        raise ConfigError("", f"cannot read config file {p}: not UTF-8 text (byte {error.start})") from error
     try:
         _refuse_duplicate_keys(yaml.compose(text, Loader=yaml.SafeLoader), "", set())
         data = yaml.safe_load(text)

@@ -64,7 +64,7 @@ _WARNINGS = {
     "refused",
     "records_suppressed",
 }
-_ERRORS = {"crash", "config_error", "model_error"}
+_ERRORS = {"crash", "config_error", "model_error", "audio_error", "relax_failed"}
 
 
 # event -> the fields that say who and what (one allowance per key); ``stop`` is never routine.

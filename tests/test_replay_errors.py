@@ -24,16 +24,15 @@ def _quiet(folder: Path) -> Path:
     return path
 
 
-def test_a_config_that_is_not_text_is_one_line_naming_it_and_a_crash_record(tmp_path: Path) -> None:
+def test_a_config_that_is_not_text_is_one_line_naming_it_and_a_config_error(tmp_path: Path) -> None:
     config = tmp_path / "handd.yaml"
     config.write_bytes(b"\xff\xfe\x00 not a YAML text file")
     result = replay(_quiet(tmp_path), config)
-    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
-    [line] = _lines(result.stderr)
-    assert line.startswith("handd replay: internal error: UnicodeDecodeError") and str(config) in line
-    [crash] = [r for r in records(result.stdout) if r["event"] == "crash"]
-    assert crash["error"] == "UnicodeDecodeError" and crash["traceback"]
-    assert not [r for r in records(result.stdout) if r["event"] == "dac"]
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert _lines(result.stderr) == [
+        f"handd replay: cannot read config file {config}: not UTF-8 text (byte 0)"
+    ]
+    assert [r["event"] for r in records(result.stdout)] == ["config_error"]
 
 
 def test_an_unusable_board_record_path_is_one_line_and_the_board_is_never_written(tmp_path: Path) -> None:
@@ -41,7 +40,7 @@ def test_an_unusable_board_record_path_is_one_line_and_the_board_is_never_writte
     result = replay(_quiet(tmp_path), config)
     assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
     [line] = _lines(result.stderr)
-    assert line.startswith("handd replay: ") and "board\\x00.jsonl" in line, line
+    assert line.startswith("handd replay: i2c open at 0x41: ") and "board\\x00.jsonl" in line, line
     assert [r["event"] for r in records(result.stdout)] == ["crash"]  # nothing opened, nothing written
 
 

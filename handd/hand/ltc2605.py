@@ -175,9 +175,12 @@ class FakeLTC2605:
         if record_path:
             try:
                 self._record_fd = os.open(record_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_CLOEXEC)
-            except OSError as error:
+            except (OSError, ValueError) as error:  # ValueError: a NUL byte in the path
                 raise I2CError(
-                    "open", address, error.errno, f"cannot open the simulated board's record {record_path}"
+                    "open",
+                    address,
+                    getattr(error, "errno", None),
+                    f"cannot open the simulated board's record {record_path!r}",
                 ) from error
         self.fail_probability = fail_probability
         self._random = random.Random(seed)
