@@ -20,13 +20,15 @@ import contextlib
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import sys
 import tempfile
 import threading
 import time
 import warnings
-from collections.abc import Iterator
+from collections import Counter
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,7 +38,7 @@ import numpy.typing as npt
 
 from handd.errors import ModelError
 from handd.listen import features, runtime
-from handd.listen.features import FeatureParams
+from handd.listen.features import FEATURE_KINDS, FeatureParams
 
 LABELS: tuple[str, ...] = ("zero", "one", "two", "three", "four", "five", "on", "off", "unknown")
 SIDECAR_FORMAT = "handd-model/1"
@@ -51,6 +53,187 @@ def sidecar_path(model_path: str | Path) -> Path:
 
 def sha256_of(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+# -- the sidecar's fields: every one the code reads, checked in one walk before any of them is used, so a
+# sidecar of the wrong shape is a `ModelError` naming the file and the field, never a TypeError later on.
+
+Check = Callable[[Any], str | None]
+"""A field's check: what is wrong with the value, said after it (``is not ...``), or None."""
+
+
+@dataclass(frozen=True)
+class Field:
+    """One expected field: a check of its value, or the table of the JSON object it holds."""
+
+    check: Check | Table
+    required: bool = True
+
+
+@dataclass(frozen=True)
+class Table:
+    """The expected fields of one JSON object; ``closed``: any other field is refused too."""
+
+    fields: Mapping[str, Field]
+    closed: bool = False
+
+
+def _shown(value: Any) -> str:
+    """The value as the sidecar spells it (JSON), cut short."""
+    text = json.dumps(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def whole(low: int, high: int) -> Check:
+    """An integer (not a boolean) in [low, high]."""
+
+    def check(value: Any) -> str | None:
+        if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+            return f"is not a whole number in {low}..{high}"
+        return None
+
+    return check
+
+
+def real(low: float, *, above: bool = False) -> Check:
+    """A finite number (not a boolean) at least ``low``, or above it."""
+
+    def check(value: Any) -> str | None:
+        number = not isinstance(value, bool) and isinstance(value, int | float)
+        if not number or not math.isfinite(value) or value < low or (above and value == low):
+            return f"is not a finite number {'>' if above else '>='} {low:g}"
+        return None
+
+    return check
+
+
+def one_of(*choices: str) -> Check:
+    def check(value: Any) -> str | None:
+        return None if value in choices and isinstance(value, str) else f"is not one of {', '.join(choices)}"
+
+    return check
+
+
+def equal_to(expected: str | int) -> Check:
+    def check(value: Any) -> str | None:
+        return None if type(value) is type(expected) and value == expected else f"is not {expected!r}"
+
+    return check
+
+
+def sha256_hex(value: Any) -> str | None:
+    if isinstance(value, str) and len(value) == 64 and all(c in "0123456789abcdef" for c in value):
+        return None
+    return "is not a sha256 (64 lowercase hex digits)"
+
+
+def _labels(value: Any) -> str | None:
+    if not isinstance(value, list) or not all(isinstance(label, str) for label in value):
+        return f"is not a list of words (handd's are {', '.join(LABELS)})"
+    twice = next((label for label, count in Counter(value).items() if count > 1), None)
+    if twice is not None:
+        return f"names {twice!r} twice"
+    if len(value) != len(LABELS):
+        return f"has {len(value)} words, not handd's {len(LABELS)} ({', '.join(LABELS)})"
+    if tuple(value) != LABELS:
+        return f"are not handd's {', '.join(LABELS)} in this order"
+    return None
+
+
+_SAMPLES = whole(1, 1 << 20)  # a count of samples: about a minute at 16 kHz is plenty for any window or frame
+_QUANTIZATION = Field(
+    Table(
+        {
+            "dtype": Field(one_of("int8", "float32")),  # the two `Classifier.scores` handles
+            "scale": Field(real(0.0)),
+            "zero_point": Field(whole(-128, 127)),
+        },
+        closed=True,
+    )
+)
+_FEATURE = Table(
+    {  # every `FeatureParams` field, each optional (its default then); semantics: `FeatureParams.from_dict`
+        "kind": Field(one_of(*FEATURE_KINDS), required=False),
+        "sample_rate": Field(whole(4000, 192_000), required=False),
+        "window_samples": Field(_SAMPLES, required=False),
+        "log_offset": Field(real(0.0, above=True), required=False),
+        "nperseg": Field(_SAMPLES, required=False),
+        "noverlap": Field(whole(0, 1 << 20), required=False),
+        "frame_samples": Field(_SAMPLES, required=False),
+        "hop_samples": Field(_SAMPLES, required=False),
+        "n_fft": Field(_SAMPLES, required=False),
+        "n_mels": Field(whole(1, 1024), required=False),
+        "f_min_hz": Field(real(0.0), required=False),
+        "f_max_hz": Field(real(0.0, above=True), required=False),
+        "floor_percentile": Field(real(0.0), required=False),
+        "floor_min": Field(real(-math.inf), required=False),
+    },
+    closed=True,
+)
+SIDECAR_FIELDS = Table(
+    {
+        "format": Field(equal_to(SIDECAR_FORMAT)),
+        "tflite_sha256": Field(sha256_hex),
+        "labels": Field(_labels),
+        "feature": Field(_FEATURE),
+        "input": Field(Table({"quantization": _QUANTIZATION})),
+        "output": Field(Table({"quantization": _QUANTIZATION})),
+        "embedding": Field(Table({"size": Field(whole(1, 1 << 16))}), required=False),
+    }
+)
+"""What `Classifier.load` reads of a ``handd-model/1`` sidecar; the rest (metrics, provenance) is a record."""
+
+
+def read_sidecar(path: Path, table: Table) -> dict[str, Any]:
+    """The sidecar at ``path``, parsed and checked against ``table``; a `ModelError` naming the file and the
+    field otherwise (the first one wrong, as a key path: ``input.quantization.scale``)."""
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise ModelError(str(path), f"cannot read the sidecar ({error.strerror or error})") from error
+    try:
+        sidecar = json.loads(data.decode())
+    except (ValueError, RecursionError) as error:  # JSONDecodeError, UnicodeDecodeError; [[[[... nested
+        raise ModelError(str(path), f"sidecar is not valid JSON ({error})") from error
+    problem = _problem(sidecar, table, "")
+    if problem is not None:
+        raise ModelError(str(path), problem)
+    assert isinstance(sidecar, dict)
+    return sidecar
+
+
+_JSON_KINDS = {
+    list: "array",
+    str: "string",
+    int: "number",
+    float: "number",
+    bool: "boolean",
+    type(None): "null",
+}
+
+
+def _problem(value: Any, table: Table, where: str) -> str | None:
+    if not isinstance(value, dict):
+        if where:
+            return f"{where}: {_shown(value)} is not a JSON object"
+        return f"the sidecar is a JSON {_JSON_KINDS.get(type(value), 'value')}, not an object"
+    unknown = sorted(set(value) - set(table.fields)) if table.closed else []
+    if unknown:
+        return f"{where}: {', '.join(unknown)} {'is' if len(unknown) == 1 else 'are'} not known to this handd"
+    for key, expected in table.fields.items():
+        at = f"{where}.{key}" if where else key
+        if key not in value:
+            if expected.required:
+                return f"{at} is missing"
+            continue
+        if isinstance(expected.check, Table):
+            problem = _problem(value[key], expected.check, at)
+        else:
+            wrong = expected.check(value[key])
+            problem = f"{at}: {_shown(value[key])} {wrong}" if wrong is not None else None
+        if problem is not None:
+            return problem
+    return None
 
 
 @dataclass(frozen=True)
@@ -183,25 +366,15 @@ class Classifier:
         side = sidecar_path(path)
         if not side.is_file():
             raise ModelError(str(side), "the model's sidecar is missing (every model travels with its .json)")
-        try:
-            sidecar = json.loads(side.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise ModelError(str(side), f"sidecar is not valid JSON ({error})") from error
-        if not isinstance(sidecar, dict) or sidecar.get("format") != SIDECAR_FORMAT:
-            raise ModelError(str(side), f"sidecar format is not {SIDECAR_FORMAT!r}")
+        sidecar = read_sidecar(side, SIDECAR_FIELDS)
         digest = sha256_of(path)
-        expected = str(sidecar.get("tflite_sha256"))
+        expected = sidecar["tflite_sha256"]
         if expected != digest:
             raise ModelError(name, f"sha256 {digest[:12]}... does not match the sidecar's {expected[:12]}...")
-        labels = tuple(sidecar.get("labels", ()))
-        if labels != LABELS:
-            raise ModelError(str(side), f"labels {list(labels)} are not handd's {list(LABELS)}")
-        try:
-            params = FeatureParams.from_dict(dict(sidecar["feature"]), str(side))
-            input_quant = Quantization(**sidecar["input"]["quantization"])
-            output_quant = Quantization(**sidecar["output"]["quantization"])
-        except (KeyError, TypeError) as error:
-            raise ModelError(str(side), f"sidecar lacks or mangles {error}") from error
+        labels = tuple(sidecar["labels"])
+        params = FeatureParams.from_dict(dict(sidecar["feature"]), str(side))
+        input_quant = Quantization(**sidecar["input"]["quantization"])
+        output_quant = Quantization(**sidecar["output"]["quantization"])
         single_output, probe = True, None
         if embedding:
             probe = make_interpreter(path, threads=1, xnnpack=False)

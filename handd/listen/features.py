@@ -103,6 +103,16 @@ class FeatureParams:
                 source,
                 f"feature window_samples {params.window_samples} is not a positive whole number of hops",
             )
+        if params.noverlap >= params.nperseg:  # the spectrogram would step by 0 or backwards
+            raise ModelError(
+                source, f"feature noverlap {params.noverlap} is not below nperseg {params.nperseg}"
+            )
+        if not params.f_min_hz < params.f_max_hz <= params.sample_rate / 2:  # else empty or NaN mel filters
+            raise ModelError(
+                source,
+                f"feature f_min_hz {params.f_min_hz} .. f_max_hz {params.f_max_hz} is not a band below "
+                f"Nyquist ({params.sample_rate / 2:g} Hz)",
+            )
         if not 0.0 <= params.floor_percentile < 100.0:
             raise ModelError(source, f"feature floor_percentile {params.floor_percentile} is not in [0, 100)")
         if params.floor_percentile > 0 and params.kind != "logmel":

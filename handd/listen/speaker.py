@@ -13,7 +13,6 @@ centred frames. resemblyzer's webrtcvad trimming is not done: the trigger's wind
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,15 @@ import numpy as np
 import numpy.typing as npt
 
 from handd.errors import ModelError
-from handd.listen.classifier import make_interpreter, sha256_of
+from handd.listen.classifier import (
+    Field,
+    Table,
+    equal_to,
+    make_interpreter,
+    read_sidecar,
+    sha256_hex,
+    sha256_of,
+)
 
 SIDECAR_FORMAT = "handd-speaker/1"
 DEFAULT_SPEAKER_MODEL = Path(__file__).resolve().parents[2] / "models" / "ge2e.tflite"
@@ -31,6 +38,24 @@ N_FFT = 400
 HOP = 160
 PARTIAL_FRAMES = 160
 TARGET_DBFS = -30.0
+SIDECAR_FIELDS = Table(
+    {
+        "format": Field(equal_to(SIDECAR_FORMAT)),
+        "tflite_sha256": Field(sha256_hex),
+        "input": Field(  # the front end it was converted for: this module's, or it hears other frames
+            Table(
+                {
+                    "power_frames": Field(equal_to(PARTIAL_FRAMES)),
+                    "n_fft": Field(equal_to(N_FFT)),
+                    "hop": Field(equal_to(HOP)),
+                    "sample_rate": Field(equal_to(SAMPLE_RATE)),
+                }
+            ),
+            required=False,
+        ),
+    }
+)
+"""What `SpeakerEncoder.load` reads of a ``handd-speaker/1`` sidecar (`classifier.read_sidecar` checks it)."""
 
 
 def power_frames(samples: npt.NDArray[Any], frames: int = PARTIAL_FRAMES) -> npt.NDArray[np.float32]:
@@ -74,13 +99,8 @@ class SpeakerEncoder:
         side = model.with_suffix(".json")
         if not model.is_file() or not side.is_file():
             raise ModelError(str(model), "no speaker model (and its .json sidecar) here")
-        try:
-            sidecar = json.loads(side.read_text())
-        except (OSError, ValueError) as error:
-            raise ModelError(str(side), f"sidecar is not valid JSON ({error})") from error
-        if sidecar.get("format") != SIDECAR_FORMAT:
-            raise ModelError(str(side), f"sidecar format is not {SIDECAR_FORMAT!r}")
-        if sidecar.get("tflite_sha256") != sha256_of(model):
+        sidecar = read_sidecar(side, SIDECAR_FIELDS)
+        if sidecar["tflite_sha256"] != sha256_of(model):
             raise ModelError(str(model), "sha256 does not match the sidecar's")
         interpreter = make_interpreter(model, threads=threads)
         shape = tuple(int(d) for d in interpreter.get_input_details()[0]["shape"])
