@@ -33,7 +33,7 @@ from typing import Any
 
 from handd import logs
 from handd.config import DEFAULT_CONFIG, Config, load_config
-from handd.errors import BusLockError, ConfigError, ControlError, HanddError, ModelError
+from handd.errors import AudioError, BusLockError, ConfigError, ControlError, HanddError, ModelError
 from handd.hand import i2c_node
 from handd.hand.actuator import Actuator
 from handd.hand.buslock import RUNTIME_DIR, BusLock, lock_path
@@ -633,7 +633,8 @@ def main_run(config_path: Path | None, socket_path: Path | None) -> int:
     """`handd run`: the daemon as systemd starts it.
 
     Every fatal error ends with exactly one line on stderr (`fatal`) and an exit code the `stopped` record
-    (when the pipeline started) carries too: 2 for a config or model error, 1 for anything else.
+    (when the pipeline started) carries too: 2 for a config, a model or a recording (``audio.source: wav``)
+    that cannot be used, 1 for anything else.
     """
     logs.configure()
     emit = logs.Emitter()
@@ -673,6 +674,10 @@ def _run(config_path: Path | None, socket_path: Path | None, emit: logs.Emitter)
     with contextlib.ExitStack() as stack:
         try:
             pipeline = stack.enter_context(start_up(config, path, emit, clock, Notifier.from_env()))
+        except AudioError as error:  # the recording audio.wav_path names: bad input, as `handd replay` says
+            emit({"event": error.code, **error.context()})
+            fatal("handd", str(error))
+            return EXIT_CONFIG
         except HanddError as error:
             emit({"event": "crash", **error.context()})
             fatal("handd", str(error))

@@ -314,6 +314,10 @@ def test_run_with_a_corrupt_recording_names_it_and_never_touches_the_bus(tmp_pat
     result = subprocess.run(
         [*HANDD, "run", "--config", str(config)], capture_output=True, text=True, timeout=60
     )
-    assert result.returncode == 1
-    assert str(wav) in result.stderr
-    assert not [r for r in records(result.stdout) if r.get("event") == "dac"]
+    assert result.returncode == 2  # bad input, as `handd replay` of the same file (docs/ARCHITECTURE.md)
+    assert [line for line in result.stderr.splitlines() if line.strip()] == [
+        f"handd: {wav}: not a readable WAV file (no fmt chunk before the end)"
+    ]
+    recs = records(result.stdout)
+    assert [r["file"] for r in recs if r.get("event") == "audio_error"] == [str(wav)]
+    assert not [r for r in recs if r.get("event") == "dac"]

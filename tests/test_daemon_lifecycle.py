@@ -395,7 +395,7 @@ def _long_socket(folder: Path) -> Path:
 # step: (what fails, the config's sections, the socket (in the folder), the exit code, what was opened)
 START_UP_FAILURES = {
     "socket in use": ({}, "c.sock", 1, []),
-    "bad recording": ({"audio": {"wav_path": "/nonexistent/quiet.wav"}}, "c.sock", 1, []),
+    "bad recording": ({"audio": {"wav_path": "/nonexistent/quiet.wav"}}, "c.sock", 2, []),  # bad input
     "bus lock held": ({}, "c.sock", 1, ["source"]),
     "bus will not open": (
         {"hardware": {"simulated_record": "/nonexistent/board.jsonl"}},
