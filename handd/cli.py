@@ -188,6 +188,21 @@ def _parser() -> argparse.ArgumentParser:
         default="speaker",
         help="each utterance: a speaker first, then one of their clips (default), or any clip of the word",
     )
+    stream.add_argument(
+        "--thresholds",
+        type=float,
+        nargs="+",
+        default=(),
+        metavar="T",
+        help="a threshold curve from one replay: the stream is replayed once at threshold 1.0, which "
+        "records every window's scores and every second look any lower threshold asks for, then decided "
+        "again at each T and the config's own threshold by the daemon's Decider (refractory time, margin, "
+        "safety words), in order: the windows do not depend on the threshold, so this is the replay at T, "
+        "exactly (to the records' 4-decimal scores). The headline is the config's threshold; a second table "
+        "and metrics.json's `thresholds` are the curve; records.jsonl holds the replay at 1.0. Each T from "
+        "decision.second_look_from (0 when null) to below 1; refused with decision.word_thresholds, an "
+        "enrollment file that exists or owner_only (the records hold no voice)",
+    )
     stream.set_defaults(func=_eval_stream)
 
     enroll_eval = eval_sub.add_parser(
@@ -454,6 +469,7 @@ def _eval_stream(args: argparse.Namespace) -> int:
         vad=args.vad,
         model=args.model,
         draw=args.draw,
+        thresholds=args.thresholds,
     )
 
 

@@ -45,6 +45,31 @@ It is replayed through the daemon's own `Pipeline` (audio time, simulated hand) 
 
 For the false-movement count the gestures start armed and `off` does not disarm, so every accepted number word
 would move the hand: the count is the pessimistic one.
+
+A threshold curve from one replay (``--thresholds T ...``, `threshold_curve`): the stream is replayed once
+at ``decision.threshold`` `RECORDING_THRESHOLD` (1.0), where no window is accepted (save one scored 1.0), so
+every first window whose best command reaches ``decision.second_look_from`` gets its second look and every
+window's scores are in the records. Then, for each threshold, a fresh `Decider` (the config's decision at
+that threshold: margin, refractory time and safety words as in the daemon) decides the recorded windows in
+their order, a second-look window only where that `Decider` asked for it after its utterance's first
+window (`Decider.wants_second_look`); an accepted word becomes a ``command`` record at its window's time, and
+a ``gesture`` record when the `GestureMachine` (armed, ``off`` not disarming, as above) moves the hand; the
+records are scored as a run's. The headline figures are the config's own threshold (always in the curve).
+
+It is exact, not an estimate: the trigger's windows do not depend on the decision (a second look adds a
+window, it moves none); a window's decision depends only on its scores, its time and the words accepted
+before it (the refractory time), which the re-decision replays in the same order with the daemon's own
+`Decider`; and a window that any threshold below 1 looks at again was rejected for its confidence at 1.0
+too, so its second look is in the records (those only the recording asked for are skipped). Checked against
+real runs at three thresholds on a fixture stream (tests/test_stream_eval_curve.py) and, at 0.85, on the
+validation and test streams (docs/MODEL.md). Limits: a threshold from ``second_look_from`` (0 without it)
+to below 1; refused are ``word_thresholds`` (the curve moves one threshold for every word), and an
+enrollment file that exists or owner-only (the enrollment's adaptation and the voice rules need the voice,
+which the records do not hold). The records round scores to 4 decimals and times to 1 ms: a window whose top
+score rounds to the threshold itself could go the other way live. The compute times in the latency are the
+recording run's. ``records.jsonl`` holds the recording run's records (every window with its scores and
+every second look; its few commands are threshold 1.0's), not the re-decided commands, so the curve can be
+re-decided from it later; ``metrics.json`` holds the headline and a ``thresholds`` list.
 """
 
 from __future__ import annotations
@@ -53,6 +78,7 @@ import asyncio
 import dataclasses
 import functools
 import json
+import sys
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -63,9 +89,11 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 import numpy.typing as npt
 
+from handd.hand.gestures import GestureMachine, GestureSettings
 from handd.learn import data
 from handd.listen import wavfile
 from handd.listen.classifier import LABELS
+from handd.listen.decision import Accepted, Decider, DecisionSettings
 from handd.listen.features import SAMPLE_RATE
 from handd.logs import Emitter, Record
 
@@ -92,6 +120,9 @@ DRIFT_DB = 4.0
 DRIFT_KNOT_S = 10.0
 SECOND_LAYER_DB = (0.0, 10.0)
 LOCAL_SNR_S = 1.0
+RECORDING_THRESHOLD = 1.0
+"""The threshold of the one replay a threshold curve is re-decided from (module docstring): every window a
+threshold below it rejects for its confidence it rejects too, so each second look they ask for is recorded."""
 
 
 @dataclass(frozen=True)
@@ -418,6 +449,92 @@ def _poisson_interval(count: int) -> tuple[float, float]:
     return low, float(chi2.ppf(0.975, 2 * count + 2)) / 2
 
 
+def curve_thresholds(decision: DecisionSettings, thresholds: Sequence[float]) -> list[float]:
+    """The thresholds of the curve: those asked for and the config's own, in order; none without any."""
+    return sorted({*thresholds, decision.threshold}) if thresholds else []
+
+
+def curve_refusal(decision: DecisionSettings, thresholds: Sequence[float]) -> str | None:
+    """Why the threshold curve of ``decision`` over ``thresholds`` (and its own), re-decided from one replay,
+    would not be exact (one line), or None when it would be, or no curve is asked for (module docstring)."""
+    if not thresholds:
+        return None
+    low = decision.second_look_from or 0.0
+    outside = [t for t in curve_thresholds(decision, thresholds) if not low <= t < 1.0]
+    if outside:
+        own = " (decision.threshold is always in the curve)" if decision.threshold in outside else ""
+        return (
+            f"--thresholds: {' '.join(f'{t:g}' for t in outside)} outside [{low:g}, 1){own}: from "
+            "decision.second_look_from (0 when null) to below 1, where the one replay decides them exactly"
+        )
+    if decision.word_thresholds:
+        return (
+            "--thresholds moves one threshold for every word, so it cannot keep decision.word_thresholds "
+            f"{dict(decision.word_thresholds)}: set them to {{}} or run without --thresholds"
+        )
+    if decision.owner_only or (decision.enrollment and Path(decision.enrollment).exists()):
+        what = "owner_only is on" if decision.owner_only else f"the enrollment {decision.enrollment} exists"
+        return (
+            f"--thresholds re-decides from the classifier's scores alone, without the voice, and {what} "
+            "(its adaptation, owner-only and the other-voice bar need the voice): set decision.enrollment "
+            "to '' and owner_only to false, or run without --thresholds"
+        )
+    return None
+
+
+def redecide(
+    records: Sequence[Record], decision: DecisionSettings, gestures: GestureSettings
+) -> tuple[list[Record], int]:
+    """The records a replay at ``decision`` would have made, from one at `RECORDING_THRESHOLD` (module
+    docstring): the windows it would have classified (as recorded, their decision fields the recording's),
+    a ``command`` per accepted word and a ``gesture`` per move; and how many of those windows were second
+    looks."""
+    decider, hand = Decider(decision), GestureMachine(gestures)
+    looking_again: set[tuple[float, float]] = set()  # utterances whose second look this decider asked for
+    out: list[Record] = []
+    second_looks = 0
+    for window in records:
+        if window.get("event") != "utterance":
+            continue
+        utterance = (float(window["speech_start_t"]), float(window["speech_end_t"]))
+        if window.get("second_look"):
+            if utterance not in looking_again:
+                continue  # one only a lower threshold (the recording's) asked for
+            looking_again.discard(utterance)
+            second_looks += 1
+        scores, now = window["scores"], float(window["audio_t"])
+        outcome = decider.decide(scores, now)
+        out.append(window)
+        if not window.get("second_look") and decider.wants_second_look(scores):
+            looking_again.add(utterance)
+        if isinstance(outcome, Accepted):
+            out.append({"event": "command", "word": outcome.word, "confidence": outcome.confidence,
+                        "audio_t": window["audio_t"]})  # fmt: skip
+            pose = hand.word(outcome.word, now).pose
+            if pose is not None:
+                out.append({"event": "gesture", "word": outcome.word, "pose": list(pose),
+                            "audio_t": window["audio_t"]})  # fmt: skip
+    return out, second_looks
+
+
+def threshold_curve(
+    utterances: Sequence[Utterance],
+    records: Sequence[Record],
+    duration_s: float,
+    config: Config,
+    thresholds: Sequence[float],
+) -> list[dict[str, Any]]:
+    """`score` of the replay at each threshold (and ``second_looks``), re-decided from ``records`` of one at
+    `RECORDING_THRESHOLD`; ``config`` is the evaluated one (its decision and gestures)."""
+    curve = []
+    for threshold in thresholds:
+        decision = dataclasses.replace(config.decision, threshold=threshold)
+        redecided, second_looks = redecide(records, decision, config.gestures)
+        metrics = score(utterances, redecided, duration_s)
+        curve.append({"threshold": threshold, "second_looks": second_looks, **metrics})
+    return curve
+
+
 async def _replay(config: Config, wav: Path) -> tuple[list[Record], float]:
     from handd.daemon import AudioClock, Pipeline
     from handd.hand.ltc2605 import FakeLTC2605
@@ -441,8 +558,15 @@ async def _replay(config: Config, wav: Path) -> tuple[list[Record], float]:
 
 
 def evaluate(config: Config, clips: Sequence[data.Clip], noise: Sequence[Path], spec: StreamSpec,
-             out: Path) -> dict[str, Any]:  # fmt: skip
-    """Build the stream, replay it, score it; writes stream.wav, truth.json and metrics.json under ``out``."""
+             out: Path, thresholds: Sequence[float] = ()) -> dict[str, Any]:  # fmt: skip
+    """Build the stream, replay it, score it; writes stream.wav, truth.json and metrics.json under ``out``.
+
+    With ``thresholds``, one replay at `RECORDING_THRESHOLD` scored at each of them and the config's own
+    threshold (module docstring): the headline is the config's, ``metrics["thresholds"]`` the curve."""
+    curve_at = curve_thresholds(config.decision, thresholds)
+    problem = curve_refusal(config.decision, thresholds)
+    if problem is not None:
+        raise ValueError(problem)
     out.mkdir(parents=True, exist_ok=True)
     stream, utterances = build_stream(clips, noise, spec)
     wav = out / "stream.wav"
@@ -451,9 +575,19 @@ def evaluate(config: Config, clips: Sequence[data.Clip], noise: Sequence[Path], 
     config = dataclasses.replace(
         config, gestures=dataclasses.replace(config.gestures, start_state="armed", off_disarms=False)
     )
-    records, wall_s = asyncio.run(_replay(config, wav))
+    replayed = config
+    if curve_at:
+        replayed = dataclasses.replace(
+            config, decision=dataclasses.replace(config.decision, threshold=RECORDING_THRESHOLD)
+        )
+    records, wall_s = asyncio.run(_replay(replayed, wav))
     duration_s = len(stream) / SAMPLE_RATE
-    metrics = score(utterances, records, duration_s)
+    curve = threshold_curve(utterances, records, duration_s, config, curve_at)
+    if curve:
+        own = next(point for point in curve if point["threshold"] == config.decision.threshold)
+        metrics = {k: v for k, v in own.items() if k not in ("threshold", "second_looks")}
+    else:
+        metrics = score(utterances, records, duration_s)
     metrics["replay_speed_x"] = round(duration_s / wall_s, 1)
     metrics["snr_db"] = list(spec.snr_db)
     metrics["speakers"] = len({u.speaker for u in utterances})
@@ -466,6 +600,9 @@ def evaluate(config: Config, clips: Sequence[data.Clip], noise: Sequence[Path], 
     metrics["decision"] = {"threshold": decision.threshold, "word_thresholds": dict(decision.word_thresholds),
                            "margin": decision.margin, "refractory_s": decision.refractory_s}  # fmt: skip
     metrics["vad"] = config.trigger.vad
+    if curve:
+        metrics["recorded_at_threshold"] = RECORDING_THRESHOLD
+        metrics["thresholds"] = curve
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     with (out / "records.jsonl").open("w") as handle:
         for record in records:
@@ -518,6 +655,29 @@ def markdown(metrics: dict[str, Any]) -> str:
     return "\n".join([*lines, "", f"recall per word: {per_word}"])
 
 
+def curve_markdown(metrics: dict[str, Any]) -> str:
+    """The threshold curve (``metrics["thresholds"]``) as a table, one row per threshold."""
+    own = metrics["decision"]["threshold"]
+    lines = [
+        "| threshold | command recall (95 % interval) | substitutions | unknown words accepted "
+        "| triggers in noise | false movements per hour (95 % interval) | latency p95 |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for point in metrics["thresholds"]:
+        mark = " (config)" if point["threshold"] == own else ""
+        lines.append(
+            f"| {point['threshold']:g}{mark} | {_pct(point['recall'])}{_span(point['recall_ci95'], _pct)} "
+            f"| {point['substitutions']} | {point['unknown_accepted']} | {point['triggers_in_noise']} "
+            f"| {point['false_movements_per_hour']}{_span(point['false_movements_per_hour_ci95'], str)} "
+            f"| {point['latency_p95_ms']} ms |"
+        )
+    return "\n".join(lines)
+
+
+def _span(bounds: Sequence[float] | None, show: Callable[[float], str]) -> str:
+    return "" if not bounds else f" ({show(bounds[0])} to {show(bounds[1])})"
+
+
 def _interval(bounds: Sequence[float] | None, show: Callable[[float], str]) -> str:
     return "" if not bounds else f" (95 % interval {show(bounds[0])} to {show(bounds[1])})"
 
@@ -537,8 +697,10 @@ def main(
     vad: str | None = None,
     model: Path | None = None,
     draw: Draw = "speaker",
+    thresholds: Sequence[float] = (),
 ) -> int:
-    """``handd eval stream``; ``vad`` and ``model`` override ``trigger.vad`` and ``model.path``."""
+    """``handd eval stream``; ``vad`` and ``model`` override ``trigger.vad`` and ``model.path``;
+    ``thresholds``: the curve from one replay (module docstring)."""
     from handd.config import load_config
     from handd.errors import ConfigError
     from handd.settings import build
@@ -557,14 +719,20 @@ def main(
         config = dataclasses.replace(
             config, model=dataclasses.replace(config.model, path=str(model.resolve()))
         )
+    problem = curve_refusal(config.decision, thresholds)
+    if problem is not None:
+        print(f"handd eval stream: {problem}", file=sys.stderr)
+        return 2
     dataset = data.load_folder(folder)
     clips = dataset.select(split)  # type: ignore[arg-type]
     if not clips:
         print(f"handd eval stream: {folder} has no clips in split {split!r}")
         return 2
-    metrics = evaluate(
-        config, clips, dataset.noise, StreamSpec(minutes=minutes, seed=seed, bed=bed, draw=draw), out
-    )
+    spec = StreamSpec(minutes=minutes, seed=seed, bed=bed, draw=draw)
+    metrics = evaluate(config, clips, dataset.noise, spec, out, thresholds)
     print(markdown(metrics))
+    if "thresholds" in metrics:
+        print(f"\nthe thresholds, re-decided from the one replay at threshold {RECORDING_THRESHOLD}:\n")
+        print(curve_markdown(metrics))
     print(f"\n(records, stream and truth in {out})")
     return 0
