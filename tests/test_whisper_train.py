@@ -488,3 +488,48 @@ def test_fit_head_is_the_same_in_one_process_or_one_per_head(pooling: str) -> No
         outputs.append((head.predict(val.x.astype(np.float32), verbose=0), bias))
     np.testing.assert_allclose(outputs[0][0], outputs[1][0], atol=1e-6)
     assert outputs[0][1] == outputs[1][1]
+
+
+@pytest.mark.parametrize("calibrate_on", ["clean", "clean+noisy", "clean+noisy+placed"])
+def test_the_epoch_and_bias_are_chosen_on_the_validation_windows_asked_for(
+    toy: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, calibrate_on: str
+) -> None:
+    """clean+noisy+placed adds one augmented window per validation clip, placed as the trigger places a
+    word, to what the heads' epoch and the unknown bias are chosen on."""
+    weights = tmp_path / "model.bin"
+    encoder.write_ct2(weights, encoder.random_weights(width=8, heads=2, layers=1))
+    seen: dict[str, Any] = {}
+
+    class Stop(Exception):
+        pass
+
+    def spy(train: Any, chosen: train_whisper.EncodedSet, *args: Any) -> Any:
+        seen["chosen"] = chosen
+        raise Stop
+
+    monkeypatch.setattr(train_whisper, "fit_head", spy)
+    settings = train_whisper.WhisperTrainSettings(
+        copies=1, noise_windows=2, half_word_windows=2, synth=False, processes=1, heads=1,
+        finetune_epochs=0, calibrate_on=calibrate_on,
+    )  # fmt: skip
+    with pytest.raises(Stop):
+        train_whisper.run(
+            toy, tmp_path / "w.tflite", settings, tmp_path / "cache",
+            augment_settings=RoomAugmentSettings(rooms=2), weights_path=weights,
+        )  # fmt: skip
+    val_clips = len(LABELS) * 2 * 1  # the toy's split: one validation speaker, two takes of each label
+    windows = {"clean": 1, "clean+noisy": 2, "clean+noisy+placed": 3}[calibrate_on]
+    assert len(seen["chosen"].y) == windows * val_clips
+    placed_cached = any("placed-" in p.name for p in (tmp_path / "cache" / "whisper").iterdir())
+    assert placed_cached == (calibrate_on == "clean+noisy+placed")
+
+
+def test_an_unknown_calibration_set_is_refused_before_any_feature(toy: Path, tmp_path: Path) -> None:
+    from handd.errors import TrainingError
+
+    settings = train_whisper.WhisperTrainSettings(calibrate_on="placed")
+    with pytest.raises(TrainingError, match="calibrate_on 'placed' is not one of"):
+        train_whisper.run(
+            toy, tmp_path / "w.tflite", settings, tmp_path / "cache", weights_path=tmp_path / "x"
+        )
+    assert not (tmp_path / "cache").exists()

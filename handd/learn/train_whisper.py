@@ -78,7 +78,10 @@ class WhisperTrainSettings:
     max_minutes: float = setting(60.0, "stop training after this many minutes (wall clock)", min=0)
     heads: int = setting(5, "heads (seeds seed, seed + 1, ...), one process each; logits averaged", min=1)
     calibrate_on: str = setting(
-        "clean+noisy", "validation windows the epoch and the unknown bias are chosen on: clean or clean+noisy"
+        "clean+noisy",
+        "validation windows the epoch and the unknown bias are chosen on: clean, clean+noisy, or"
+        " clean+noisy+placed (one more augmented window per validation clip, placed as the trigger places a"
+        " word)",
     )
     mixup: float = setting(0.0, "Beta(mixup, mixup) mixing of training pairs (0: none)", min=0)
     unknown_weight: float = setting(1.0, "extra weight of the unknown (negative) training windows", min=0)
@@ -131,6 +134,12 @@ class EncodedSet:
 Mode = Literal["augmented", "clean", "noisy", "noise_only", "half_word", "placed", "placed_half_word"]
 PLACED_MODES: tuple[Mode, ...] = ("placed", "placed_half_word")
 """Windows placed as the trigger places them (`RoomAugmenter`'s ``placed``)."""
+CALIBRATE_ON: dict[str, tuple[str, ...]] = {
+    "clean": ("val",),
+    "clean+noisy": ("val", "val noisy"),
+    "clean+noisy+placed": ("val", "val noisy", "val placed"),
+}
+"""`WhisperTrainSettings.calibrate_on`: the validation sets each choice decides on (those the data has)."""
 POOLINGS: tuple[str, ...] = ("mean+max", "attention", "attention+mean", "conv")
 """`WhisperTrainSettings.pooling`: mean+max pools once before training; attention (weighted mean and max),
 attention+mean (weighted mean, mean and max) and conv (mean and max, and those of a temporal convolution)
@@ -178,6 +187,8 @@ def run(
         raise TrainingError(f"quantization {settings.quantization!r} is not one of {encoder.QUANTIZATIONS}")
     if settings.pooling not in POOLINGS:
         raise TrainingError(f"pooling {settings.pooling!r} is not one of {POOLINGS}")
+    if settings.calibrate_on not in CALIBRATE_ON:
+        raise TrainingError(f"calibrate_on {settings.calibrate_on!r} is not one of {tuple(CALIBRATE_ON)}")
     if settings.finetune_epochs and settings.pooling != "mean+max":
         raise TrainingError(
             f"fine-tuning trains mean+max heads only, not {settings.pooling}: pass --finetune-epochs 0"
@@ -231,6 +242,8 @@ def run(
         encode(name, clips, "clean", 1, keep_mels=True)
         if noise:
             encode(f"{name} noisy", clips, "noisy", 1, keep_mels=True)
+    if settings.calibrate_on == "clean+noisy+placed":
+        encode("val placed", val_clips, "placed", 1)
     print(f"encoder features: {len(train_clips)} real training clips x {settings.copies}", flush=True)
     encode("train", train_clips, "augmented", settings.copies)
     if settings.placed_copies:
@@ -279,11 +292,7 @@ def run(
     )
     train_set = _concat([sets[k] for k in training if k in sets])
 
-    if settings.calibrate_on not in ("clean", "clean+noisy"):
-        raise TrainingError(f"calibrate_on {settings.calibrate_on!r} is not clean or clean+noisy")
-    chosen_on = (
-        ["val", "val noisy"] if settings.calibrate_on == "clean+noisy" and "val noisy" in sets else ["val"]
-    )
+    chosen_on = [k for k in CALIBRATE_ON[settings.calibrate_on] if k in sets]
     choose_on = _concat([sets[k] for k in chosen_on])
     head, history, unknown_bias, heads = fit_head(train_set, choose_on, settings, time.monotonic())
     tuned = None
@@ -1153,7 +1162,9 @@ def _sidecar(
 
 def finetune_notes(finetune: dict[str, Any], settings: WhisperTrainSettings) -> list[str]:
     """The report's lines on fine-tuning: each epoch's calibrated validation figures, and the one kept."""
-    chosen = "clean and noisy" if settings.calibrate_on == "clean+noisy" else "clean"
+    chosen = {"clean": "clean", "clean+noisy": "clean and noisy"}.get(
+        settings.calibrate_on, "clean, noisy and trigger-placed"
+    )
     lines = [
         f"Fine-tuning (`handd.learn.finetune`): the encoder's last {settings.finetune_blocks} block(s) and"
         f" ln_post trained with the {settings.heads} heads; each epoch's unknown bias chosen on the"
