@@ -151,3 +151,23 @@ def test_the_thresholds_flag_reaches_main(monkeypatch: pytest.MonkeyPatch) -> No
     assert not seen[-1]["thresholds"]
     with pytest.raises(SystemExit):
         cli.main(["eval", "stream", "speech", "--thresholds", "high"])
+
+
+def test_a_second_look_the_recording_does_not_hold_is_counted_not_invented() -> None:
+    """A window rejected at 0.9 with its best command at 0.8 asks for its second look: re-decided from
+    records that hold it, that look decides; from records that do not, it is counted as missing (the row
+    is then not exact, and `main` says so) and nothing is accepted in its place."""
+    from handd.hand.gestures import GestureSettings
+
+    first = {"event": "utterance", "speech_start_t": 1.0, "speech_end_t": 1.4, "audio_t": 1.5,
+             "scores": {**dict.fromkeys(LABELS, 0.0), "one": 0.8, "unknown": 0.2}}  # fmt: skip
+    second = {**first, "audio_t": 1.8, "second_look": True,
+              "scores": {**dict.fromkeys(LABELS, 0.0), "one": 0.95, "unknown": 0.05}}  # fmt: skip
+    decision = DecisionSettings(threshold=0.9, second_look_from=0.5)
+    gestures = GestureSettings(start_state="armed", off_disarms=False)
+    records, looks, missing = stream_eval.redecide([first, second], decision, gestures)
+    assert (looks, missing) == (1, 0)
+    assert [(r["event"], r.get("word")) for r in records if r["event"] == "command"] == [("command", "one")]
+    records, looks, missing = stream_eval.redecide([first], decision, gestures)
+    assert (looks, missing) == (0, 1)
+    assert not [r for r in records if r["event"] in ("command", "gesture")]

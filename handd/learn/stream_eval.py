@@ -60,8 +60,10 @@ It is exact, not an estimate: the trigger's windows do not depend on the decisio
 window, it moves none); a window's decision depends only on its scores, its time and the words accepted
 before it (the refractory time), which the re-decision replays in the same order with the daemon's own
 `Decider`; and a window that any threshold below 1 looks at again was rejected for its confidence at 1.0
-too, so its second look is in the records (those only the recording asked for are skipped). Checked against
-real runs at three thresholds on a fixture stream (tests/test_stream_eval_curve.py) and, at 0.85, on the
+too, so its second look is in the records (those only the recording asked for are skipped). The one
+exception, a look withheld in the recording by the refractory time after a window scored 1.0, is counted
+(``missing_second_looks`` per threshold, and a stderr line). Checked against real runs at three
+thresholds on a fixture stream (tests/test_stream_eval_curve.py) and, at 0.85, on the
 validation and test streams (docs/MODEL.md). Limits: a threshold from ``second_look_from`` (0 without it)
 to below 1; refused are ``word_thresholds`` (the curve moves one threshold for every word), and an
 enrollment file that exists or owner-only (the enrollment's adaptation and the voice rules need the voice,
@@ -120,6 +122,8 @@ DRIFT_DB = 4.0
 DRIFT_KNOT_S = 10.0
 SECOND_LAYER_DB = (0.0, 10.0)
 LOCAL_SNR_S = 1.0
+CURVE_ONLY = ("threshold", "second_looks", "missing_second_looks")
+"""A curve point's own fields, not the headline's."""
 RECORDING_THRESHOLD = 1.0
 """The threshold of the one replay a threshold curve is re-decided from (module docstring): every window a
 threshold below it rejects for its confidence it rejects too, so each second look they ask for is recorded."""
@@ -484,11 +488,12 @@ def curve_refusal(decision: DecisionSettings, thresholds: Sequence[float]) -> st
 
 def redecide(
     records: Sequence[Record], decision: DecisionSettings, gestures: GestureSettings
-) -> tuple[list[Record], int]:
+) -> tuple[list[Record], int, int]:
     """The records a replay at ``decision`` would have made, from one at `RECORDING_THRESHOLD` (module
     docstring): the windows it would have classified (as recorded, their decision fields the recording's),
-    a ``command`` per accepted word and a ``gesture`` per move; and how many of those windows were second
-    looks."""
+    a ``command`` per accepted word and a ``gesture`` per move; how many of those windows were second
+    looks; and how many second looks it asked for that the recording does not hold (0 when the curve is
+    exact: the recording's refractory time after a window scored 1.0 can withhold one)."""
     decider, hand = Decider(decision), GestureMachine(gestures)
     looking_again: set[tuple[float, float]] = set()  # utterances whose second look this decider asked for
     out: list[Record] = []
@@ -514,7 +519,7 @@ def redecide(
             if pose is not None:
                 out.append({"event": "gesture", "word": outcome.word, "pose": list(pose),
                             "audio_t": window["audio_t"]})  # fmt: skip
-    return out, second_looks
+    return out, second_looks, len(looking_again)
 
 
 def threshold_curve(
@@ -524,14 +529,17 @@ def threshold_curve(
     config: Config,
     thresholds: Sequence[float],
 ) -> list[dict[str, Any]]:
-    """`score` of the replay at each threshold (and ``second_looks``), re-decided from ``records`` of one at
-    `RECORDING_THRESHOLD`; ``config`` is the evaluated one (its decision and gestures)."""
+    """`score` of the replay at each threshold (and ``second_looks``, ``missing_second_looks``), re-decided
+    from ``records`` of one at `RECORDING_THRESHOLD`; ``config`` is the evaluated one (its decision and
+    gestures)."""
     curve = []
     for threshold in thresholds:
         decision = dataclasses.replace(config.decision, threshold=threshold)
-        redecided, second_looks = redecide(records, decision, config.gestures)
+        redecided, second_looks, missing = redecide(records, decision, config.gestures)
         metrics = score(utterances, redecided, duration_s)
-        curve.append({"threshold": threshold, "second_looks": second_looks, **metrics})
+        curve.append(
+            {"threshold": threshold, "second_looks": second_looks, "missing_second_looks": missing, **metrics}
+        )
     return curve
 
 
@@ -585,7 +593,7 @@ def evaluate(config: Config, clips: Sequence[data.Clip], noise: Sequence[Path], 
     curve = threshold_curve(utterances, records, duration_s, config, curve_at)
     if curve:
         own = next(point for point in curve if point["threshold"] == config.decision.threshold)
-        metrics = {k: v for k, v in own.items() if k not in ("threshold", "second_looks")}
+        metrics = {k: v for k, v in own.items() if k not in CURVE_ONLY}
     else:
         metrics = score(utterances, records, duration_s)
     metrics["replay_speed_x"] = round(duration_s / wall_s, 1)
@@ -666,20 +674,20 @@ def curve_markdown(metrics: dict[str, Any]) -> str:
     for point in metrics["thresholds"]:
         mark = " (config)" if point["threshold"] == own else ""
         lines.append(
-            f"| {point['threshold']:g}{mark} | {_pct(point['recall'])}{_span(point['recall_ci95'], _pct)} "
+            f"| {point['threshold']:g}{mark} | {_pct(point['recall'])}"
+            f"{_interval(point['recall_ci95'], _pct, '')} "
             f"| {point['substitutions']} | {point['unknown_accepted']} | {point['triggers_in_noise']} "
-            f"| {point['false_movements_per_hour']}{_span(point['false_movements_per_hour_ci95'], str)} "
+            f"| {point['false_movements_per_hour']}"
+            f"{_interval(point['false_movements_per_hour_ci95'], str, '')} "
             f"| {point['latency_p95_ms']} ms |"
         )
     return "\n".join(lines)
 
 
-def _span(bounds: Sequence[float] | None, show: Callable[[float], str]) -> str:
-    return "" if not bounds else f" ({show(bounds[0])} to {show(bounds[1])})"
-
-
-def _interval(bounds: Sequence[float] | None, show: Callable[[float], str]) -> str:
-    return "" if not bounds else f" (95 % interval {show(bounds[0])} to {show(bounds[1])})"
+def _interval(
+    bounds: Sequence[float] | None, show: Callable[[float], str], label: str = "95 % interval "
+) -> str:
+    return "" if not bounds else f" ({label}{show(bounds[0])} to {show(bounds[1])})"
 
 
 def _pct(value: float | None) -> str:
@@ -734,5 +742,12 @@ def main(
     if "thresholds" in metrics:
         print(f"\nthe thresholds, re-decided from the one replay at threshold {RECORDING_THRESHOLD}:\n")
         print(curve_markdown(metrics))
+        for point in metrics["thresholds"]:
+            if point["missing_second_looks"]:
+                print(
+                    f"handd eval stream: at {point['threshold']:g}, {point['missing_second_looks']} second"
+                    " looks were asked for that the replay at 1.0 did not record: that row is not exact",
+                    file=sys.stderr,
+                )
     print(f"\n(records, stream and truth in {out})")
     return 0
