@@ -7,9 +7,10 @@ needs neither pyaudio nor tensorflow and `run` never imports tensorflow.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from handd import __version__
@@ -366,6 +367,34 @@ def _replay(args: argparse.Namespace) -> int:
 
 
 def _classify(args: argparse.Namespace) -> int:
+    """`handd classify`. Every error ends in one stderr line, as `handd replay`'s do: a model or an
+    enrollment that cannot be used (exit 2), a WAV that cannot be read (named; the other files are still
+    classified; exit 1), and anything nothing here expected as ``internal error: Type: message (while
+    <step>)`` (exit 1), never a traceback."""
+    try:
+        return _classify_clips(args)
+    except Exception as error:  # a bug: one line naming the step, as `daemon.main_replay` says one
+        notes = getattr(error, "__notes__", ())
+        line = " ".join([f"internal error: {type(error).__name__}: {error}", *notes])
+        print(f"handd classify: {' '.join(line.split())}", file=sys.stderr)
+        return 1
+
+
+@contextlib.contextmanager
+def _while(step: str) -> Iterator[None]:
+    """An error the step did not expect (not a `HanddError`) says which step, and so which file, it came
+    from (`BaseException.add_note`), as `daemon._while` does for `handd replay`."""
+    from handd.errors import HanddError
+
+    try:
+        yield
+    except Exception as error:
+        if not isinstance(error, HanddError):
+            error.add_note(f"(while {step})")
+        raise
+
+
+def _classify_clips(args: argparse.Namespace) -> int:
     from handd.errors import AudioError, EnrollmentError, ModelError
     from handd.listen import enroll_store, wavfile
     from handd.listen.classifier import DEFAULT_MODEL, Classifier
@@ -373,44 +402,51 @@ def _classify(args: argparse.Namespace) -> int:
     from handd.listen.speaker import DEFAULT_SPEAKER_MODEL, SpeakerEncoder
 
     enrollment, speaker = None, None
+    model_path = args.model or DEFAULT_MODEL
     try:
-        model = Classifier.load(args.model or DEFAULT_MODEL, embedding=args.enrollment is not None)
+        with _while(f"loading the model {model_path}"):
+            model = Classifier.load(model_path, embedding=args.enrollment is not None)
         if args.enrollment is not None:
-            payload = enroll_store.load(args.enrollment, model.sha256)
-            enrollment = Enrollment.from_payload(payload, str(args.enrollment))
+            with _while(f"loading the enrollment {args.enrollment}"):
+                payload = enroll_store.load(args.enrollment, model.sha256)
+                enrollment = Enrollment.from_payload(payload, str(args.enrollment))
             if enrollment.voice is not None and enrollment.voice.encoder != "model":
-                speaker = SpeakerEncoder.load(args.speaker_model or DEFAULT_SPEAKER_MODEL)
+                speaker_path = args.speaker_model or DEFAULT_SPEAKER_MODEL
+                with _while(f"loading the speaker model {speaker_path}"):
+                    speaker = SpeakerEncoder.load(speaker_path)
     except (ModelError, EnrollmentError) as error:
         print(f"handd classify: {error}", file=sys.stderr)
         return 2
     failures = 0
     for path in args.wavs:
         try:
-            samples = wavfile.one_second(wavfile.read(path), model.window_samples)
+            with _while(f"reading {path}"):
+                samples = wavfile.one_second(wavfile.read(path), model.window_samples)
         except AudioError as error:
             print(f"handd classify: {error}", file=sys.stderr)
             failures += 1
             continue
-        prediction = model.classify(samples)
-        record = {
-            "file": str(path),
-            "label": prediction.label,
-            "confidence": round(prediction.confidence, 4),
-            "scores": prediction.scores,
-        }
-        if enrollment is not None and prediction.embedding is not None:
-            scores = enrollment.adapt_scores(prediction.scores, prediction.embedding)
-            label = max(scores, key=lambda name: scores[name])
-            record.update(label=label, confidence=scores[label], scores=scores)
-            record["general"] = {"label": prediction.label, "confidence": round(prediction.confidence, 4)}
-            voice = enrollment.voice
-            if voice is not None and (voice.encoder == "model" or speaker is not None):
-                vector = prediction.embedding if speaker is None else speaker.embed(samples)
-                match = voice.match(vector)
-                record["voice_match"] = round(match, 4)
-                record["voice_threshold"] = voice.threshold
-                record["owner"] = match >= voice.threshold
-            record["decision"] = NO_DECISION
+        with _while(f"classifying {path}"):
+            prediction = model.classify(samples)
+            record = {
+                "file": str(path),
+                "label": prediction.label,
+                "confidence": round(prediction.confidence, 4),
+                "scores": prediction.scores,
+            }
+            if enrollment is not None and prediction.embedding is not None:
+                scores = enrollment.adapt_scores(prediction.scores, prediction.embedding)
+                label = max(scores, key=lambda name: scores[name])
+                record.update(label=label, confidence=scores[label], scores=scores)
+                record["general"] = {"label": prediction.label, "confidence": round(prediction.confidence, 4)}
+                voice = enrollment.voice
+                if voice is not None and (voice.encoder == "model" or speaker is not None):
+                    vector = prediction.embedding if speaker is None else speaker.embed(samples)
+                    match = voice.match(vector)
+                    record["voice_match"] = round(match, 4)
+                    record["voice_threshold"] = voice.threshold
+                    record["owner"] = match >= voice.threshold
+                record["decision"] = NO_DECISION
         print(json.dumps(record), flush=True)
     return 1 if failures else 0
 
