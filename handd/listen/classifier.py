@@ -140,6 +140,13 @@ def _labels(value: Any) -> str | None:
     return None
 
 
+def _tensor_shape(value: Any) -> str | None:
+    """A tensor's shape as the model's details give it (`_check_tensors` compares the two)."""
+    if not isinstance(value, list) or not value or any(whole(1, 1 << 20)(d) is not None for d in value):
+        return "is not a tensor shape (a list of whole numbers from 1)"
+    return None
+
+
 _SAMPLES = whole(1, 1 << 20)  # a count of samples: about a minute at 16 kHz is plenty for any window or frame
 _QUANTIZATION = Field(
     Table(
@@ -176,8 +183,8 @@ SIDECAR_FIELDS = Table(
         "tflite_sha256": Field(sha256_hex),
         "labels": Field(_labels),
         "feature": Field(_FEATURE),
-        "input": Field(Table({"quantization": _QUANTIZATION})),
-        "output": Field(Table({"quantization": _QUANTIZATION})),
+        "input": Field(Table({"shape": Field(_tensor_shape), "quantization": _QUANTIZATION})),
+        "output": Field(Table({"shape": Field(_tensor_shape), "quantization": _QUANTIZATION})),
         "embedding": Field(Table({"size": Field(whole(1, 1 << 16))}), required=False),
     }
 )
@@ -448,6 +455,10 @@ class Classifier:
             raise ModelError(
                 str(self.model_path), f"output has {out['shape']} values, not {len(self.labels)}"
             )
+        for what, detail in (("input", inp), ("output", out)):  # the output: the scores, as found above
+            shape, said = [int(d) for d in detail["shape"]], self.sidecar[what]["shape"]
+            if shape != said:
+                raise ModelError(side, f"{what}.shape: the sidecar says {said}, the model has {shape}")
 
     @property
     def input_shape(self) -> tuple[int, ...]:
