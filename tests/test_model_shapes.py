@@ -1,9 +1,12 @@
-"""A sidecar's ``input.shape`` and ``output.shape`` are the model's: `Classifier.load` compares them with the
-TFLite model's input tensor and its scores output (for the Whisper model, which also outputs its
-embedding, the output with one value per label), and refuses a sidecar that says otherwise, naming the
-sidecar, the field, what it says and what the model has.
+"""A sidecar describes the model beside it and a model handd can feed.
 
-Each case copies a shipped model and its sidecar into a temporary folder and edits the copy's shape (the
+Its ``input.shape`` and ``output.shape`` are the model's: `Classifier.load` compares them with the TFLite
+model's input tensor and its scores output (for the Whisper model, which also outputs its embedding, the
+output with one value per label), and refuses a sidecar that says otherwise, naming the sidecar, the
+field, what it says and what the model has. Its ``feature.sample_rate`` is 16 kHz, the rate handd
+captures at and the trigger cuts its windows at (`classifier._capture_rate`), or absent (16 kHz then).
+
+Each case copies a shipped model and its sidecar into a temporary folder and edits the copy (the
 sidecar's sha256 is still the copied model's).
 """
 
@@ -29,16 +32,16 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def _copy(folder: Path, name: str, what: str, shape: Any) -> tuple[Path, Path]:
-    """``models/<name>.tflite`` and its sidecar copied into ``folder``, the sidecar's ``<what>.shape`` set to
-    ``shape`` (None: deleted): (model, sidecar)."""
+def _copy(folder: Path, name: str, what: str, value: Any, field: str = "shape") -> tuple[Path, Path]:
+    """``models/<name>.tflite`` and its sidecar copied into ``folder``, the sidecar's ``<what>.<field>`` set
+    to ``value`` (None: deleted): (model, sidecar)."""
     model = folder / f"{name}.tflite"
     shutil.copyfile(MODELS / f"{name}.tflite", model)
     sidecar = json.loads((MODELS / f"{name}.json").read_text())
-    if shape is None:
-        del sidecar[what]["shape"]
+    if value is None:
+        del sidecar[what][field]
     else:
-        sidecar[what]["shape"] = shape
+        sidecar[what][field] = value
     sidecar_path(model).write_text(json.dumps(sidecar))
     return model, sidecar_path(model)
 
@@ -94,3 +97,23 @@ def test_a_shape_that_is_not_one_is_a_model_error_naming_the_field(
         Classifier.load(model)
     assert caught.value.path == str(side)
     assert words in str(caught.value)
+
+
+@pytest.mark.parametrize(
+    ("name", "rate"), [("kws", 8000), ("kws", 44100), ("whisper", 48000), ("paper", 22050)]
+)
+def test_a_model_at_another_sample_rate_is_refused_naming_the_field(
+    tmp_path: Path, name: str, rate: int
+) -> None:
+    model, side = _copy(tmp_path, name, "feature", rate, field="sample_rate")
+    with pytest.raises(ModelError) as caught:
+        Classifier.load(model)
+    assert caught.value.path == str(side)
+    assert str(caught.value) == (
+        f"{side}: feature.sample_rate: {rate} is not 16000: handd captures and cuts its windows at 16000 Hz"
+    )
+
+
+def test_a_sidecar_without_a_sample_rate_is_16_khz(tmp_path: Path) -> None:
+    model, _ = _copy(tmp_path, "kws", "feature", None, field="sample_rate")
+    assert Classifier.load(model).params.sample_rate == 16000

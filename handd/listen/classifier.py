@@ -147,6 +147,15 @@ def _tensor_shape(value: Any) -> str | None:
     return None
 
 
+def _capture_rate(value: Any) -> str | None:
+    """The rate handd captures at. `features.compute` would resample a window to another rate, but the
+    trigger (and `wavfile.one_second`) count ``window_samples`` at 16 kHz while `features.compute` counts
+    them at this rate: a model of another rate would hear a window of the wrong length."""
+    if equal_to(features.SAMPLE_RATE)(value) is None:
+        return None
+    return f"is not {features.SAMPLE_RATE}: handd captures and cuts its windows at {features.SAMPLE_RATE} Hz"
+
+
 _SAMPLES = whole(1, 1 << 20)  # a count of samples: about a minute at 16 kHz is plenty for any window or frame
 _QUANTIZATION = Field(
     Table(
@@ -161,7 +170,7 @@ _QUANTIZATION = Field(
 _FEATURE = Table(
     {  # every `FeatureParams` field, each optional (its default then); semantics: `FeatureParams.from_dict`
         "kind": Field(one_of(*FEATURE_KINDS), required=False),
-        "sample_rate": Field(whole(4000, 192_000), required=False),
+        "sample_rate": Field(_capture_rate, required=False),
         "window_samples": Field(_SAMPLES, required=False),
         "log_offset": Field(real(0.0, above=True), required=False),
         "nperseg": Field(_SAMPLES, required=False),
