@@ -201,8 +201,8 @@ def _parser() -> argparse.ArgumentParser:
         "safety words), in order: the windows do not depend on the threshold, so this is the replay at T, "
         "exactly (to the records' 4-decimal scores). The headline is the config's threshold; a second table "
         "and metrics.json's `thresholds` are the curve; records.jsonl holds the replay at 1.0. Each T from "
-        "decision.second_look_from (0 when null) to below 1; refused with decision.word_thresholds, an "
-        "enrollment file that exists or owner_only (the records hold no voice)",
+        "0 to below 1; refused with decision.word_thresholds, an enrollment file that exists or owner_only "
+        "(the records hold no voice)",
     )
     stream.set_defaults(func=_eval_stream)
 

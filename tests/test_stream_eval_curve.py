@@ -13,12 +13,14 @@ import numpy as np
 import pytest
 import yaml
 from daemon_helpers import MODEL
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from handd.config import Config
 from handd.learn import data, stream_eval
 from handd.listen import wavfile
 from handd.listen.classifier import LABELS
-from handd.listen.decision import DecisionSettings
+from handd.listen.decision import Decider, DecisionSettings
 
 FIXTURES = Path(__file__).resolve().parent / "data"
 SAME = ("recall", "recall_per_word", "substitutions", "unknown_accepted", "triggers_in_noise",
@@ -66,11 +68,12 @@ def test_one_replay_re_decided_at_a_threshold_is_the_replay_at_that_threshold(tm
     clips = _fixture_clips()
     noise = _babble(tmp_path, clips)
     spec = stream_eval.StreamSpec(minutes=2.0, seed=1, snr_db=(10.0, 30.0))
-    metrics = stream_eval.evaluate(_config(0.7), clips, noise, spec, tmp_path / "curve", [0.9, 0.5])
+    metrics = stream_eval.evaluate(_config(0.7), clips, noise, spec, tmp_path / "curve", [0.9, 0.5, 0.2])
     curve = {point["threshold"]: point for point in metrics["thresholds"]}
-    assert list(curve) == [0.5, 0.7, 0.9], "in order, the config's own threshold included"
+    assert list(curve) == [0.2, 0.5, 0.7, 0.9], "in order, the config's own threshold included"
     assert {k: metrics[k] for k in SAME} == {k: curve[0.7][k] for k in SAME}, "the headline is the config's"
     assert curve[0.5]["recall"] > curve[0.9]["recall"] and curve[0.5]["false_movements"] > 0
+    assert curve[0.2]["second_looks"], "below second_look_from (0.3) a window with unknown on top looks again"
     heard_late = 0
     for threshold, point in curve.items():
         real = stream_eval.evaluate(_config(threshold), clips, noise, spec, tmp_path / f"at-{threshold}")
@@ -85,7 +88,7 @@ def test_one_replay_re_decided_at_a_threshold_is_the_replay_at_that_threshold(tm
         "records.jsonl is the replay at 1.0: more second looks than any threshold asks for"
     )
     table = stream_eval.curve_markdown(metrics)
-    assert table.count("\n") == 4 and "\n| 0.7 (config) | " in table
+    assert table.count("\n") == 5 and "\n| 0.7 (config) | " in table
 
 
 def test_without_thresholds_nothing_is_re_decided(tmp_path: Path) -> None:
@@ -100,10 +103,10 @@ def test_without_thresholds_nothing_is_re_decided(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("decision", "thresholds", "says"),
     [
-        ({"second_look_from": 0.5}, [0.4, 0.8], "0.4 outside [0.5, 1)"),
-        ({"second_look_from": 0.5}, [1.0], "1 outside [0.5, 1)"),
+        ({"second_look_from": 0.5}, [-0.1, 0.4, 0.8], "-0.1 outside [0, 1)"),
+        ({"second_look_from": 0.5}, [1.0], "1 outside [0, 1)"),
         ({"second_look_from": None}, [float("nan")], "nan outside [0, 1)"),
-        ({"second_look_from": 0.5, "threshold": 0.3}, [0.8], "decision.threshold is always in the curve"),
+        ({"threshold": 1.0}, [0.8], "1 outside [0, 1) (decision.threshold is always in the curve)"),
         ({"word_thresholds": {"off": 0.5}}, [0.8], "cannot keep decision.word_thresholds {'off': 0.5}"),
         ({"owner_only": True}, [0.8], "without the voice, and owner_only is on"),
     ],
@@ -116,6 +119,33 @@ def test_a_curve_that_would_not_be_exact_is_refused(
     config = dataclasses.replace(_config(0.7), decision=settings)
     with pytest.raises(ValueError, match="--thresholds"):
         stream_eval.evaluate(config, [], [], stream_eval.StreamSpec(), Path("unused"), thresholds)
+
+
+def test_a_threshold_below_second_look_from_is_not_refused() -> None:
+    assert stream_eval.curve_refusal(DecisionSettings(second_look_from=0.5), [0.0, 0.2, 0.49]) is None
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    weights=st.lists(st.floats(0.0, 1.0), min_size=len(LABELS), max_size=len(LABELS)),
+    threshold=st.floats(0.0, 0.999),
+    second_look_from=st.floats(0.0, 1.0),
+    margin=st.sampled_from([0.0, 0.1, 0.3]),
+)
+def test_every_second_look_a_threshold_asks_for_the_recording_at_1_asks_for_too(
+    weights: list[float], threshold: float, second_look_from: float, margin: float
+) -> None:
+    """Why the curve is exact at any threshold below 1, ``second_look_from`` or not: below it a window
+    rejected under its threshold asks for no second look, but one rejected as ``unknown`` or for the margin
+    with its best command at ``second_look_from`` still does, and so does the replay at 1.0."""
+    total = sum(weights) or 1.0
+    scores = {label: round(w / total, 4) for label, w in zip(LABELS, weights, strict=True)}
+    looks: list[bool] = []
+    for at in (threshold, stream_eval.RECORDING_THRESHOLD):
+        decider = Decider(DecisionSettings(threshold=at, second_look_from=second_look_from, margin=margin))
+        decider.decide(scores, 1.0)
+        looks.append(decider.wants_second_look(scores))
+    assert looks[1] or not looks[0], scores
 
 
 def test_an_enrollment_is_refused_only_when_its_file_exists(tmp_path: Path) -> None:

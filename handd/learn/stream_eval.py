@@ -60,14 +60,17 @@ It is exact, not an estimate: the trigger's windows do not depend on the decisio
 window, it moves none); a window's decision depends only on its scores, its time and the words accepted
 before it (the refractory time), which the re-decision replays in the same order with the daemon's own
 `Decider`; and a window that any threshold below 1 looks at again was rejected for its confidence at 1.0
-too, so its second look is in the records (those only the recording asked for are skipped). The one
+too, so its second look is in the records (those only the recording asked for are skipped). Below
+``second_look_from`` as well: a window under such a threshold has its best command under
+``second_look_from`` and no second look, while one rejected there as ``unknown`` or for the margin with its
+best command at ``second_look_from`` or above still asks for one, which 1.0 asks for too. The one
 exception, a look withheld in the recording by the refractory time after a window scored 1.0, is counted
-(``missing_second_looks`` per threshold, and a stderr line). Checked against real runs at three
-thresholds on a fixture stream (tests/test_stream_eval_curve.py) and, at 0.85, on the
-validation and test streams (docs/MODEL.md). Limits: a threshold from ``second_look_from`` (0 without it)
-to below 1; refused are ``word_thresholds`` (the curve moves one threshold for every word), and an
-enrollment file that exists or owner-only (the enrollment's adaptation and the voice rules need the voice,
-which the records do not hold). The records round scores to 4 decimals and times to 1 ms: a window whose top
+(``missing_second_looks`` per threshold, and a stderr line). Checked against real runs at four
+thresholds, one below ``second_look_from``, on a fixture stream (tests/test_stream_eval_curve.py) and, at
+0.85, on the validation and test streams (docs/MODEL.md). Limits: a threshold from 0 to below 1; refused are
+``word_thresholds`` (the curve moves one threshold for every word), and an enrollment file that exists or
+owner-only (the enrollment's adaptation and the voice rules need the voice, which the records do not
+hold). The records round scores to 4 decimals and times to 1 ms: a window whose top
 score rounds to the threshold itself could go the other way live. The compute times in the latency are the
 recording run's. ``records.jsonl`` holds the recording run's records (every window with its scores and
 every second look; its few commands are threshold 1.0's), not the re-decided commands, so the curve can be
@@ -463,13 +466,12 @@ def curve_refusal(decision: DecisionSettings, thresholds: Sequence[float]) -> st
     would not be exact (one line), or None when it would be, or no curve is asked for (module docstring)."""
     if not thresholds:
         return None
-    low = decision.second_look_from or 0.0
-    outside = [t for t in curve_thresholds(decision, thresholds) if not low <= t < 1.0]
+    outside = [t for t in curve_thresholds(decision, thresholds) if not 0.0 <= t < 1.0]
     if outside:
         own = " (decision.threshold is always in the curve)" if decision.threshold in outside else ""
         return (
-            f"--thresholds: {' '.join(f'{t:g}' for t in outside)} outside [{low:g}, 1){own}: from "
-            "decision.second_look_from (0 when null) to below 1, where the one replay decides them exactly"
+            f"--thresholds: {' '.join(f'{t:g}' for t in outside)} outside [0, 1){own}: below 1, where the "
+            "one replay at 1 decides them exactly"
         )
     if decision.word_thresholds:
         return (
