@@ -19,7 +19,7 @@ import pytest
 pytest.importorskip("tensorflow")
 pytest.importorskip("pyroomacoustics")
 
-from handd.learn import encoder, train_whisper
+from handd.learn import data, encoder, train_whisper
 from handd.learn.augment import RoomAugmentSettings
 from handd.listen import features, wavfile
 from handd.listen.classifier import LABELS, Classifier, make_interpreter
@@ -533,3 +533,61 @@ def test_an_unknown_calibration_set_is_refused_before_any_feature(toy: Path, tmp
             toy, tmp_path / "w.tflite", settings, tmp_path / "cache", weights_path=tmp_path / "x"
         )
     assert not (tmp_path / "cache").exists()
+
+
+def test_rare_words_are_the_other_words_said_fewest_times() -> None:
+    def clip(word: str) -> data.Clip:
+        return data.Clip(Path(f"{word}.wav"), data.label_of(word), word, "sc2test", "s0", "train")
+
+    clips = [clip("left")] * 3 + [clip("bird")] * 2 + [clip("one")] * 9
+    rare = train_whisper.rare_words(clips, below=3)
+    assert "bird" in rare and "wow" in rare  # said twice, never
+    assert "left" not in rare and "one" not in rare  # said 3 times; a command, never an other word
+    assert set(rare) < set(data.SPEECH_COMMANDS_WORDS)
+
+
+def test_rare_word_copies_add_windows_of_the_real_rare_clips(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The training windows grow by ``rare_word_copies`` per real training clip of a rare other word."""
+    root = tmp_path / "data"
+    rows = []
+    for speaker in range(5):
+        for index, label in enumerate(LABELS):
+            for take in range(2):
+                word = ("bird" if take else "left") if label == "unknown" else label
+                relative = f"{label}/s{speaker}_{take}.wav"
+                (root / label).mkdir(parents=True, exist_ok=True)
+                wavfile.write(root / relative, _word(index, speaker, take))
+                row = {"path": relative, "label": label, "word": word, "source": "toy"}
+                rows.append({**row, "speaker": f"s{speaker}"})
+    with (root / "manifest.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    weights = tmp_path / "model.bin"
+    encoder.write_ct2(weights, encoder.random_weights(width=8, heads=2, layers=1))
+    seen: list[int] = []
+
+    class Stop(Exception):
+        pass
+
+    def spy(train: train_whisper.EncodedSet, *args: Any) -> Any:
+        seen.append(len(train.y))
+        raise Stop
+
+    monkeypatch.setattr(train_whisper, "fit_head", spy)
+    for copies in (0, 2):
+        settings = train_whisper.WhisperTrainSettings(
+            copies=1, noise_windows=0, half_word_windows=0, synth=False, processes=1, heads=1,
+            finetune_epochs=0, rare_word_below=5, rare_word_copies=copies,
+        )  # fmt: skip
+        with pytest.raises(Stop):
+            train_whisper.run(
+                root, tmp_path / "w.tflite", settings, tmp_path / "cache",
+                augment_settings=RoomAugmentSettings(rooms=2), weights_path=weights,
+            )  # fmt: skip
+    train = data.load_folder(root).select("train")
+    rare = train_whisper.rare_words(train, 5)
+    said = sum(1 for c in train if c.label == "unknown" and c.word in rare)
+    assert "bird" in rare and said and seen[1] - seen[0] == 2 * said

@@ -26,8 +26,9 @@ import json
 import os
 import sys
 import time
+from collections import Counter
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -67,6 +68,13 @@ class WhisperTrainSettings:
     noise_windows: int = setting(600, "background-only training windows (unknown)", min=0)
     half_word_windows: int = setting(800, "half-word training windows (unknown)", min=0)
     near_word_clips: int = setting(20, "extra synthetic clips per near-word", min=0)
+    rare_word_below: int = setting(
+        40, "an other word the real training speakers say fewer times than this is a rare word", min=1
+    )
+    rare_word_clips: int = setting(0, "extra synthetic clips of each rare other word (`rare_words`)", min=0)
+    rare_word_copies: int = setting(
+        0, "extra augmented windows of each real training clip of a rare other word", min=0
+    )
     seed: int = setting(0, "fixes the split, the augmentation, the weights and the batch order")
     synth: bool = setting(True, "add synthesized speech to the training set")
     processes: int = setting(2, "feature workers", min=1)
@@ -270,6 +278,24 @@ def run(
         encode("synthetic", synthetic, "augmented", settings.copies)
         if settings.placed_copies:
             encode("synthetic placed", synthetic, "placed", settings.placed_copies)
+    rare = rare_words(train_clips, settings.rare_word_below)
+    if rare and (settings.rare_word_clips or settings.rare_word_copies):
+        print(f"rare other words (fewer than {settings.rare_word_below} real clips): {', '.join(rare)}")
+    if rare and settings.synth and settings.rare_word_clips:
+        rare_cfg = synth_settings or synth.SynthSettings(seed=settings.seed)
+        extra = synth.synthesize(
+            cache / "synth",
+            replace(rare_cfg, per_command=0, per_unknown=settings.rare_word_clips, seed=rare_cfg.seed + 2),
+            words=rare,
+        )
+        print(f"encoder features: {len(extra)} synthetic clips of rare words x {settings.copies}", flush=True)
+        encode("synthetic rare", extra, "augmented", settings.copies)
+        synthetic += extra
+    if rare and settings.rare_word_copies:
+        rare_clips = [c for c in train_clips if c.label == "unknown" and c.word in rare]
+        if rare_clips:
+            print(f"encoder features: {len(rare_clips)} real clips of rare words x {settings.rare_word_copies}")
+            encode("train rare", rare_clips, "augmented", settings.rare_word_copies)
     commands = [c for c in train_clips + synthetic if c.label != "unknown"]
     negatives_from = [commands[int(i)] for i in rng.integers(0, len(commands), settings.half_word_windows)]
     print(f"encoder features: {len(negatives_from)} half-word windows", flush=True)
@@ -286,6 +312,8 @@ def run(
         "train placed",
         "synthetic",
         "synthetic placed",
+        "synthetic rare",
+        "train rare",
         "noise_only",
         "half_word",
         "placed_half_word",
@@ -418,6 +446,14 @@ class _Context:
 
 _WORKER: _Context | None = None
 _INTERPRETER: Any = None
+
+
+def rare_words(clips: Sequence[Clip], below: int) -> tuple[str, ...]:
+    """The other Speech Commands words that ``clips`` (the real training clips) hold fewer than ``below``
+    times: "forward", "wow", "bird"... are 4-14 clips each against 130-280 for "up" or "left", and they are
+    the words the validation streams hear as a command."""
+    said = Counter(clip.word for clip in clips if clip.label == "unknown")
+    return tuple(w for w in data.SPEECH_COMMANDS_WORDS if data.label_of(w) == "unknown" and said[w] < below)
 
 
 def encoded_set(
