@@ -294,7 +294,9 @@ def run(
     if rare and settings.rare_word_copies:
         rare_clips = [c for c in train_clips if c.label == "unknown" and c.word in rare]
         if rare_clips:
-            print(f"encoder features: {len(rare_clips)} real clips of rare words x {settings.rare_word_copies}")
+            print(
+                f"encoder features: {len(rare_clips)} real clips of rare words x {settings.rare_word_copies}"
+            )
             encode("train rare", rare_clips, "augmented", settings.rare_word_copies)
     commands = [c for c in train_clips + synthetic if c.label != "unknown"]
     negatives_from = [commands[int(i)] for i in rng.integers(0, len(commands), settings.half_word_windows)]
