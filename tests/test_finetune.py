@@ -37,7 +37,7 @@ def _heads(count: int, hidden: int = 8) -> list[train_whisper.DenseHead]:
     ]
 
 
-def _run(rate: float, epochs: int = 3) -> tuple[encoder.EncoderWeights, finetune.Tuned]:
+def _run(rate: float, epochs: int = 3, keep: float = 1.0) -> tuple[encoder.EncoderWeights, finetune.Tuned]:
     weights = encoder.EncoderWeights.from_ct2(encoder.random_weights(width=WIDTH, heads=2, layers=2))
     centres = np.random.default_rng(5).standard_normal((len(LABELS), WIDTH)).astype(np.float32)
     train, val = _windows(720, 0, centres), _windows(270, 1, centres)
@@ -49,6 +49,7 @@ def _run(rate: float, epochs: int = 3) -> tuple[encoder.EncoderWeights, finetune
         finetune_blocks=1,
         unknown_accepted_target=1.0,
         dropout=0.0,
+        finetune_keep=keep,
     )
     return weights, finetune.finetune(
         weights, train, train_whisper._sample_weights(train.y, settings), val, _heads(2), settings
@@ -80,3 +81,21 @@ def test_with_nothing_learned_the_frozen_encoder_is_kept() -> None:
     for name, value in weights.variables.items():
         np.testing.assert_array_equal(value, tuned.weights.variables[name])
     np.testing.assert_array_equal(tuned.heads[1].w2, _heads(2)[1].w2)
+
+
+def test_interpolated_weights_lie_between_those_before_and_the_kept_epoch() -> None:
+    """finetune_keep (WiSE-FT): every tuned variable and head array is that share of the way from its value
+    before fine-tuning to the kept epoch's, and the bias is chosen again for them."""
+    weights, full = _run(rate=0.01)
+    _, half = _run(rate=0.01, keep=0.5)
+    assert full.interpolated is None and half.interpolated is not None
+    assert half.epoch == full.epoch > 0 and half.interpolated["keep"] == 0.5
+    for name in full.tuned:
+        expected = 0.5 * full.weights.variables[name] + 0.5 * weights.variables[name]
+        np.testing.assert_allclose(half.weights.variables[name], expected, rtol=1e-4, atol=1e-4)
+    before = _heads(2)
+    for b, f, h in zip(before, full.heads, half.heads, strict=True):
+        np.testing.assert_allclose(h.w2, 0.5 * (b.w2 + f.w2), rtol=1e-4, atol=1e-4)
+        assert not np.allclose(h.w2, f.w2)
+    assert half.unknown_bias == half.interpolated["bias"]
+    assert 0.0 <= half.interpolated["balanced_accuracy"] <= 1.0

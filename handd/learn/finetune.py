@@ -53,6 +53,8 @@ class Tuned:
     """Per epoch (0 first): loss (none for 0), calibrated validation accuracy and unknown accepted, bias."""
     tuned: list[str]
     """The encoder variables fine-tuning changed (`encoder.tail_variables`)."""
+    interpolated: dict[str, float] | None = None
+    """With ``finetune_keep`` below 1: that share, the bias chosen again and its validation figures."""
 
 
 def finetune(
@@ -188,6 +190,31 @@ def finetune(
     assert kept is not None
     epoch, bias, tuned, tuned_heads = kept
     print(f"fine-tuning: kept epoch {epoch} (unknown bias {bias:.2f})", flush=True)
+    interpolated = None
+    keep = settings.finetune_keep
+    if epoch and keep < 1.0:
+        # WiSE-FT (Wortsman et al., 2022): the weights a share ``keep`` of the way from those before
+        # fine-tuning to the fine-tuned ones, the bias chosen again on the same validation windows.
+        tuned = {n: (keep * tuned[n] + (1 - keep) * weights.variables[n]).astype(np.float32) for n in names}
+        tuned_heads = [
+            _between(before, after, keep) for before, after in zip(heads, tuned_heads, strict=True)
+        ]
+        for n, variable in encoder_vars.items():
+            variable.assign(tuned[n])
+        for four, head in zip(head_vars, tuned_heads, strict=True):
+            for variable, value in zip(four, (head.w1, head.b1, head.w2, head.b2), strict=True):
+                variable.assign(value)
+        probs = train_whisper._softmax(val_logits())
+        bias, scores = train_whisper.calibrated(
+            probs, val, settings.threshold, settings.unknown_accepted_target
+        )
+        interpolated = {"keep": keep, "bias": bias, **scores}
+        print(
+            f"fine-tuning: {100 * keep:g} % of the way to epoch {epoch}; validation at {settings.threshold:g}"
+            f" with bias {bias:.2f}: speaker-balanced {scores['balanced_accuracy']:.4f} / unknown accepted"
+            f" {scores['unknown_accepted']:.4f}",
+            flush=True,
+        )
     return Tuned(
         encoder.EncoderWeights({**weights.variables, **tuned}, weights.heads),
         tuned_heads,
@@ -195,4 +222,14 @@ def finetune(
         epoch,
         history,
         names,
+        interpolated,
     )
+
+
+def _between(before: DenseHead, after: DenseHead, keep: float) -> DenseHead:
+    """The head a share ``keep`` of the way from ``before`` to ``after``."""
+    from handd.learn import train_whisper
+
+    pairs = zip((before.w1, before.b1, before.w2, before.b2), (after.w1, after.b1, after.w2, after.b2))
+    w1, b1, w2, b2 = ((keep * b + (1 - keep) * a).astype(np.float32) for a, b in pairs)
+    return train_whisper.DenseHead(w1, b1, w2, b2)

@@ -124,6 +124,13 @@ class WhisperTrainSettings:
         2e-4, "Adam's step size for the heads while fine-tuning", min=0
     )
     finetune_batch_size: int = setting(64, "windows per fine-tuning step", min=1)
+    finetune_keep: float = setting(
+        1.0,
+        "how far the shipped encoder tail and heads go from their weights before fine-tuning to the epoch"
+        " kept (WiSE-FT: 1 is the fine-tuned weights; the unknown bias is chosen again)",
+        min=0,
+        max=1,
+    )
 
 
 @dataclass
@@ -1148,7 +1155,13 @@ def _sidecar(
         blocks = settings.finetune_blocks
         encoder_words = (
             f"pretrained; its last {'block' if blocks == 1 else f'{blocks} blocks'} and ln_post"
-            f" fine-tuned with the heads ({tuned.epoch} epoch{'s' if tuned.epoch > 1 else ''})"
+            f" fine-tuned with the heads ({tuned.epoch} epoch{'s' if tuned.epoch > 1 else ''}"
+            + (
+                f", then {100 * tuned.interpolated['keep']:g} % of the way from the weights before"
+                if tuned.interpolated
+                else ""
+            )
+            + ")"
         )
     side: dict[str, Any] = {
         "format": SIDECAR_FORMAT,
@@ -1176,9 +1189,11 @@ def _sidecar(
             "kept_epoch": tuned.epoch,
             "epochs": tuned.history,
             "tuned_variables": tuned.tuned if tuned.epoch else [],
+            "interpolated": tuned.interpolated,
             "what": (
                 "the source weights (provenance) with these encoder variables replaced by their fine-tuned"
-                " values; epoch 0 is the frozen encoder"
+                " values (with interpolated: that share of the way from the source weights to them); epoch 0"
+                " is the frozen encoder"
             ),
         },
         "training_data": {
@@ -1220,6 +1235,15 @@ def finetune_notes(finetune: dict[str, Any], settings: WhisperTrainSettings) -> 
             f" {_percent(row['unknown_accepted'])} | {row['bias']:.2f} |"
             f" {'yes' if row['epoch'] == finetune['kept_epoch'] else ''} |"
         )
+    mixed = finetune.get("interpolated")
+    if mixed:
+        lines += [
+            "",
+            f"Shipped: {100 * mixed['keep']:g} % of the way from the weights before fine-tuning to epoch"
+            f" {finetune['kept_epoch']}'s (WiSE-FT), the unknown bias chosen again: {mixed['bias']:.2f},"
+            f" validation {_percent(mixed['balanced_accuracy'])} / {_percent(mixed['unknown_accepted'])}"
+            " unknown accepted.",
+        ]
     return lines
 
 
