@@ -18,6 +18,12 @@ After every epoch the heads' averaged logits on the validation windows get their
 calibrated speaker-balanced accuracy is kept; epoch 0, the frozen encoder, competes too, so fine-tuning
 never ships a model that validates worse than the frozen one.
 
+Then the kept tail and heads move back towards their weights before fine-tuning: each becomes
+``finetune_keep`` (0.7) of the kept epoch's value and the rest of the value before (WiSE-FT, Wortsman et al.,
+2022), and the unknown bias is chosen again on the same validation windows. On the validation streams this
+gave 0.9 (pieces) and 1.8 (continuous noise) points more recall at equal false movements (docs/MODEL.md,
+"Session 13").
+
 Measured (docs/MODEL.md, "Five heads on one fine-tuned block"; speaker-balanced at 0.7, the shipped two
 blocks): validation clean + noisy 97.0 % / 0.8 % unknown accepted against 94.6 % / 0.9 % frozen; test
 95.2 % / 2.1 % against 91.9 % / 1.7 %; the Speech Commands test speakers 93.8 % against 89.3 %.
@@ -230,6 +236,6 @@ def _between(before: DenseHead, after: DenseHead, keep: float) -> DenseHead:
     """The head a share ``keep`` of the way from ``before`` to ``after``."""
     from handd.learn import train_whisper
 
-    pairs = zip((before.w1, before.b1, before.w2, before.b2), (after.w1, after.b1, after.w2, after.b2))
-    w1, b1, w2, b2 = ((keep * b + (1 - keep) * a).astype(np.float32) for a, b in pairs)
+    old, new = (before.w1, before.b1, before.w2, before.b2), (after.w1, after.b1, after.w2, after.b2)
+    w1, b1, w2, b2 = ((keep * b + (1 - keep) * a).astype(np.float32) for a, b in zip(old, new, strict=True))
     return train_whisper.DenseHead(w1, b1, w2, b2)

@@ -125,9 +125,10 @@ class WhisperTrainSettings:
     )
     finetune_batch_size: int = setting(64, "windows per fine-tuning step", min=1)
     finetune_keep: float = setting(
-        1.0,
+        0.7,
         "how far the shipped encoder tail and heads go from their weights before fine-tuning to the epoch"
-        " kept (WiSE-FT: 1 is the fine-tuned weights; the unknown bias is chosen again)",
+        " kept (WiSE-FT; 1: the fine-tuned weights; the unknown bias is chosen again; docs/MODEL.md,"
+        " \"Session 13\")",
         min=0,
         max=1,
     )
