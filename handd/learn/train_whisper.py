@@ -128,7 +128,7 @@ class WhisperTrainSettings:
         0.7,
         "how far the shipped encoder tail and heads go from their weights before fine-tuning to the epoch"
         " kept (WiSE-FT; 1: the fine-tuned weights; the unknown bias is chosen again; docs/MODEL.md,"
-        " \"Session 13\")",
+        ' "Session 13")',
         min=0,
         max=1,
     )
