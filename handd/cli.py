@@ -7,10 +7,9 @@ needs neither pyaudio nor tensorflow and `run` never imports tensorflow.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 from handd import __version__
@@ -380,22 +379,8 @@ def _classify(args: argparse.Namespace) -> int:
         return 1
 
 
-@contextlib.contextmanager
-def _while(step: str) -> Iterator[None]:
-    """An error the step did not expect (not a `HanddError`) says which step, and so which file, it came
-    from (`BaseException.add_note`), as `daemon._while` does for `handd replay`."""
-    from handd.errors import HanddError
-
-    try:
-        yield
-    except Exception as error:
-        if not isinstance(error, HanddError):
-            error.add_note(f"(while {step})")
-        raise
-
-
 def _classify_clips(args: argparse.Namespace) -> int:
-    from handd.errors import AudioError, EnrollmentError, ModelError
+    from handd.errors import AudioError, EnrollmentError, ModelError, noting_step
     from handd.listen import enroll_store, wavfile
     from handd.listen.classifier import DEFAULT_MODEL, Classifier
     from handd.listen.enrollment import Enrollment
@@ -404,15 +389,15 @@ def _classify_clips(args: argparse.Namespace) -> int:
     enrollment, speaker = None, None
     model_path = args.model or DEFAULT_MODEL
     try:
-        with _while(f"loading the model {model_path}"):
+        with noting_step(f"loading the model {model_path}"):
             model = Classifier.load(model_path, embedding=args.enrollment is not None)
         if args.enrollment is not None:
-            with _while(f"loading the enrollment {args.enrollment}"):
+            with noting_step(f"loading the enrollment {args.enrollment}"):
                 payload = enroll_store.load(args.enrollment, model.sha256)
                 enrollment = Enrollment.from_payload(payload, str(args.enrollment))
             if enrollment.voice is not None and enrollment.voice.encoder != "model":
                 speaker_path = args.speaker_model or DEFAULT_SPEAKER_MODEL
-                with _while(f"loading the speaker model {speaker_path}"):
+                with noting_step(f"loading the speaker model {speaker_path}"):
                     speaker = SpeakerEncoder.load(speaker_path)
     except (ModelError, EnrollmentError) as error:
         print(f"handd classify: {error}", file=sys.stderr)
@@ -420,13 +405,13 @@ def _classify_clips(args: argparse.Namespace) -> int:
     failures = 0
     for path in args.wavs:
         try:
-            with _while(f"reading {path}"):
+            with noting_step(f"reading {path}"):
                 samples = wavfile.one_second(wavfile.read(path), model.window_samples)
         except AudioError as error:
             print(f"handd classify: {error}", file=sys.stderr)
             failures += 1
             continue
-        with _while(f"classifying {path}"):
+        with noting_step(f"classifying {path}"):
             prediction = model.classify(samples)
             record = {
                 "file": str(path),

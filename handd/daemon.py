@@ -33,7 +33,15 @@ from typing import Any
 
 from handd import logs
 from handd.config import DEFAULT_CONFIG, Config, load_config
-from handd.errors import AudioError, BusLockError, ConfigError, ControlError, HanddError, ModelError
+from handd.errors import (
+    AudioError,
+    BusLockError,
+    ConfigError,
+    ControlError,
+    HanddError,
+    ModelError,
+    noting_step,
+)
 from handd.hand import i2c_node
 from handd.hand.actuator import Actuator
 from handd.hand.buslock import RUNTIME_DIR, BusLock, lock_path
@@ -815,7 +823,7 @@ def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> 
 
 
 def _replay(wav: Path, config_path: Path | None, realtime: bool, emit: logs.Emitter) -> int:
-    with _while(f"reading the config {config_path}"):
+    with noting_step(f"reading the config {config_path}"):
         try:
             config = load_config(config_path)
         except ConfigError as error:
@@ -832,7 +840,7 @@ def _replay(wav: Path, config_path: Path | None, realtime: bool, emit: logs.Emit
     clock = AudioClock()
     record = config.hardware.simulated_record
     with contextlib.ExitStack() as opened:  # as `start_up`: what was opened is closed, in reverse order
-        with _while(f"opening the recording {wav}"):
+        with noting_step(f"opening the recording {wav}"):
             try:
                 source = open_source(config, emit)
             except HanddError as error:
@@ -840,7 +848,9 @@ def _replay(wav: Path, config_path: Path | None, realtime: bool, emit: logs.Emit
                 fatal("handd replay", str(error))
                 return EXIT_CONFIG
         opened.callback(source.close)
-        with _while(f"opening the simulated board's record {record!r}" if record else "opening the board"):
+        with noting_step(
+            f"opening the simulated board's record {record!r}" if record else "opening the board"
+        ):
             try:  # the simulated board's record file (hardware.simulated_record) may not open
                 bus = open_bus(config, clock.now, emit)
             except HanddError as error:
@@ -864,18 +874,6 @@ def _replay(wav: Path, config_path: Path | None, realtime: bool, emit: logs.Emit
         fatal("handd replay", pipeline.failure)
     _report_log_errors(emit, "handd replay")
     return exit_code
-
-
-@contextlib.contextmanager
-def _while(step: str) -> Iterator[None]:
-    """An error the step did not expect (not a `HanddError`) says which step it came from, the file named
-    (`BaseException.add_note`), so that `main_replay`'s one line tells the user which file to look at."""
-    try:
-        yield
-    except Exception as error:
-        if not isinstance(error, HanddError):
-            error.add_note(f"(while {step})")
-        raise
 
 
 def main_relax(config_path: Path | None, runtime_dir: Path = RUNTIME_DIR) -> int:

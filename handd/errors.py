@@ -17,6 +17,8 @@ Every error carries ``code``, a stable short string that logs and the control so
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from typing import Any
 
 
@@ -145,3 +147,16 @@ class TrainingError(HanddError):
     """Training data or settings that cannot be used."""
 
     code = "training_error"
+
+
+@contextlib.contextmanager
+def noting_step(step: str) -> Iterator[None]:
+    """An error the step did not expect (not a `HanddError`) says which step, and so which file, it came
+    from (`BaseException.add_note`): the one line `handd replay` and `handd classify` print for it names
+    the file to look at."""
+    try:
+        yield
+    except Exception as error:
+        if not isinstance(error, HanddError):
+            error.add_note(f"(while {step})")
+        raise

@@ -490,6 +490,33 @@ def test_fit_head_is_the_same_in_one_process_or_one_per_head(pooling: str) -> No
     assert outputs[0][1] == outputs[1][1]
 
 
+def _sets_for_the_heads(
+    data_dir: Path,
+    tmp_path: Path,
+    settings: train_whisper.WhisperTrainSettings,
+    weights: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> tuple[train_whisper.EncodedSet, train_whisper.EncodedSet]:
+    """What `train_whisper.run` hands `fit_head` (the training windows and those the epoch and bias are
+    chosen on); the run stops there."""
+    seen: list[train_whisper.EncodedSet] = []
+
+    class Stop(Exception):
+        pass
+
+    def spy(train: train_whisper.EncodedSet, chosen: train_whisper.EncodedSet, *args: Any) -> Any:
+        seen.extend((train, chosen))
+        raise Stop
+
+    monkeypatch.setattr(train_whisper, "fit_head", spy)
+    with pytest.raises(Stop):
+        train_whisper.run(
+            data_dir, tmp_path / "w.tflite", settings, tmp_path / "cache",
+            augment_settings=RoomAugmentSettings(rooms=2), weights_path=weights,
+        )  # fmt: skip
+    return seen[0], seen[1]
+
+
 @pytest.mark.parametrize("calibrate_on", ["clean", "clean+noisy", "clean+noisy+placed"])
 def test_the_epoch_and_bias_are_chosen_on_the_validation_windows_asked_for(
     toy: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, calibrate_on: str
@@ -498,28 +525,14 @@ def test_the_epoch_and_bias_are_chosen_on_the_validation_windows_asked_for(
     word, to what the heads' epoch and the unknown bias are chosen on."""
     weights = tmp_path / "model.bin"
     encoder.write_ct2(weights, encoder.random_weights(width=8, heads=2, layers=1))
-    seen: dict[str, Any] = {}
-
-    class Stop(Exception):
-        pass
-
-    def spy(train: Any, chosen: train_whisper.EncodedSet, *args: Any) -> Any:
-        seen["chosen"] = chosen
-        raise Stop
-
-    monkeypatch.setattr(train_whisper, "fit_head", spy)
     settings = train_whisper.WhisperTrainSettings(
         copies=1, noise_windows=2, half_word_windows=2, synth=False, processes=1, heads=1,
         finetune_epochs=0, calibrate_on=calibrate_on,
     )  # fmt: skip
-    with pytest.raises(Stop):
-        train_whisper.run(
-            toy, tmp_path / "w.tflite", settings, tmp_path / "cache",
-            augment_settings=RoomAugmentSettings(rooms=2), weights_path=weights,
-        )  # fmt: skip
+    _, chosen = _sets_for_the_heads(toy, tmp_path, settings, weights, monkeypatch)
     val_clips = len(LABELS) * 2 * 1  # the toy's split: one validation speaker, two takes of each label
     windows = {"clean": 1, "clean+noisy": 2, "clean+noisy+placed": 3}[calibrate_on]
-    assert len(seen["chosen"].y) == windows * val_clips
+    assert len(chosen.y) == windows * val_clips
     placed_cached = any("placed-" in p.name for p in (tmp_path / "cache" / "whisper").iterdir())
     assert placed_cached == (calibrate_on == "clean+noisy+placed")
 
@@ -568,25 +581,13 @@ def test_rare_word_copies_add_windows_of_the_real_rare_clips(
     weights = tmp_path / "model.bin"
     encoder.write_ct2(weights, encoder.random_weights(width=8, heads=2, layers=1))
     seen: list[int] = []
-
-    class Stop(Exception):
-        pass
-
-    def spy(train: train_whisper.EncodedSet, *args: Any) -> Any:
-        seen.append(len(train.y))
-        raise Stop
-
-    monkeypatch.setattr(train_whisper, "fit_head", spy)
     for copies in (0, 2):
         settings = train_whisper.WhisperTrainSettings(
             copies=1, noise_windows=0, half_word_windows=0, synth=False, processes=1, heads=1,
             finetune_epochs=0, rare_word_below=5, rare_word_copies=copies,
         )  # fmt: skip
-        with pytest.raises(Stop):
-            train_whisper.run(
-                root, tmp_path / "w.tflite", settings, tmp_path / "cache",
-                augment_settings=RoomAugmentSettings(rooms=2), weights_path=weights,
-            )  # fmt: skip
+        train_set, _ = _sets_for_the_heads(root, tmp_path, settings, weights, monkeypatch)
+        seen.append(len(train_set.y))
     train = data.load_folder(root).select("train")
     rare = train_whisper.rare_words(train, 5)
     said = sum(1 for c in train if c.label == "unknown" and c.word in rare)
