@@ -177,8 +177,10 @@ def test_handctl_drives_the_daemon_then_sigterm_relaxes_everything(
     # The looped demo recording goes on while armed: a word the daemon acted on since arming may move the
     # hand (the encoder model hears most of them; its window may have ended just before the arm while it was
     # still being classified, and be acted on before `armed` was read); the junk above may not, and it
-    # records no command. While stopped every command is refused, so "since arming" is "since the stop".
-    heard_since = after.get("last_command") is not None and after["last_command"] != stopped.get("last_command")
+    # records no command. No command moves the hand while it is stopped, so a command recorded since the
+    # stop is the only thing that may have moved it.
+    last = after.get("last_command")
+    heard_since = last is not None and last != stopped.get("last_command")
     assert after["pose"] == [0.0] * 5 or heard_since, (after, armed, stopped)
 
     sent = time.monotonic()
