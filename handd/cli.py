@@ -373,9 +373,9 @@ def _classify(args: argparse.Namespace) -> int:
     try:
         return _classify_clips(args)
     except Exception as error:  # a bug: one line naming the step, as `daemon.main_replay` says one
-        notes = getattr(error, "__notes__", ())
-        line = " ".join([f"internal error: {type(error).__name__}: {error}", *notes])
-        print(f"handd classify: {' '.join(line.split())}", file=sys.stderr)
+        from handd.errors import internal_error
+
+        print(f"handd classify: {' '.join(internal_error(error).split())}", file=sys.stderr)
         return 1
 
 

@@ -40,6 +40,7 @@ from handd.errors import (
     ControlError,
     HanddError,
     ModelError,
+    internal_error,
     noting_step,
 )
 from handd.hand import i2c_node
@@ -283,7 +284,7 @@ class Pipeline:
         crashed.append(error)
         self.emit({"event": "crash", **_describe(error)})
         if self.failure is None:
-            self.failure = str(error) if isinstance(error, HanddError) else _one_line(error)
+            self.failure = str(error) if isinstance(error, HanddError) else internal_error(error)
 
     async def _listen(
         self, model: Classifier, wearer: Wearer, hand: Hand, actuator: Actuator, stop: asyncio.Event
@@ -566,10 +567,6 @@ def _describe(failure: BaseException) -> dict[str, Any]:
     }
 
 
-def _one_line(failure: BaseException) -> str:
-    return f"internal error: {type(failure).__name__}: {failure}"
-
-
 def fatal(prog: str, message: str) -> None:
     """The one stderr line of a fatal error (what `systemctl status` shows). Never raises: stderr may be
     as broken as stdout."""
@@ -650,7 +647,7 @@ def main_run(config_path: Path | None, socket_path: Path | None) -> int:
         return _run(config_path, socket_path, emit)
     except Exception as error:  # a bug outside the pipeline: one line here, the details in the record
         emit({"event": "crash", **_describe(error)})
-        fatal("handd", _one_line(error))
+        fatal("handd", internal_error(error))
         return EXIT_ERROR
 
 
@@ -818,7 +815,7 @@ def main_replay(wav: Path, config_path: Path | None, realtime: bool = False) -> 
         return _replay(wav, config_path, realtime, emit)
     except Exception as error:  # a bug outside the pipeline: one line here, the details in the record
         emit({"event": "crash", **_describe(error)})
-        fatal("handd replay", " ".join([_one_line(error), *getattr(error, "__notes__", ())]))
+        fatal("handd replay", internal_error(error))
         return EXIT_ERROR
 
 

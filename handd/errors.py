@@ -149,6 +149,12 @@ class TrainingError(HanddError):
     code = "training_error"
 
 
+def internal_error(error: BaseException) -> str:
+    """What an error nothing expected (a bug) says on stderr: ``internal error: Type: message``, then the
+    step `noting_step` noted, if any."""
+    return " ".join([f"internal error: {type(error).__name__}: {error}", *getattr(error, "__notes__", ())])
+
+
 @contextlib.contextmanager
 def noting_step(step: str) -> Iterator[None]:
     """An error the step did not expect (not a `HanddError`) says which step, and so which file, it came

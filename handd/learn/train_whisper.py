@@ -460,8 +460,8 @@ _INTERPRETER: Any = None
 
 def rare_words(clips: Sequence[Clip], below: int) -> tuple[str, ...]:
     """The other Speech Commands words that ``clips`` (the real training clips) hold fewer than ``below``
-    times: "forward", "wow", "bird"... are 4-14 clips each against 130-280 for "up" or "left", and they are
-    the words the validation streams hear as a command."""
+    times: "forward", "wow", "bird"... are 4-14 clips each against 130-280 for "up" or "left", and most of
+    the other words the validation streams hear as a command are among them."""
     said = Counter(clip.word for clip in clips if clip.label == "unknown")
     return tuple(w for w in data.SPEECH_COMMANDS_WORDS if data.label_of(w) == "unknown" and said[w] < below)
 
