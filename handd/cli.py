@@ -164,6 +164,20 @@ def _parser() -> argparse.ArgumentParser:
     clips.add_argument(
         "--noisy", action="store_true", help="also score each clip over the background noise at 5-30 dB SNR"
     )
+    clips.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="also score at this config's decision.threshold (the installed one: etc/handd.yaml)",
+    )
+    clips.add_argument(
+        "--threshold",
+        type=float,
+        action="append",
+        default=[],
+        metavar="T",
+        help="also score at T, 0-1 (repeatable; 0.5 and 0.7 always)",
+    )
     clips.set_defaults(func=_eval_clips)
     stream = eval_sub.add_parser("stream", help="build a labelled stream, replay it, score the pipeline")
     stream.add_argument("folder", type=Path)
@@ -471,9 +485,22 @@ def _enroll(args: argparse.Namespace) -> int:
 
 
 def _eval_clips(args: argparse.Namespace) -> int:
+    from handd.config import load_config
+    from handd.errors import HanddError
     from handd.learn import evaluate
 
-    return evaluate.main_clips(args.folder, args.model, args.split, args.out, args.noisy)
+    extra = list(args.threshold)
+    if args.config is not None:
+        try:
+            extra.append(load_config(args.config).decision.threshold)
+        except HanddError as error:
+            print(f"handd eval clips: {error}", file=sys.stderr)
+            return 2
+    bad = [t for t in extra if not 0.0 <= t <= 1.0]
+    if bad:
+        print(f"handd eval clips: --threshold {bad[0]:g} is outside 0-1", file=sys.stderr)
+        return 2
+    return evaluate.main_clips(args.folder, args.model, args.split, args.out, args.noisy, extra)
 
 
 def _eval_stream(args: argparse.Namespace) -> int:

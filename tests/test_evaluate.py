@@ -216,6 +216,51 @@ def test_eval_clips_noisy_adds_rows_over_the_background(
     assert (tmp_path / "b" / "confusion_all_noisy_kws_tflite__int8.png").is_file()
 
 
+def test_report_scores_at_the_thresholds_it_is_given(tmp_path: Path) -> None:
+    # A "two" at 0.8 is a command at 0.7 and unknown at 0.85: the extra column must tell them apart.
+    y = np.array([2, 2, U, U], np.int64)
+    probs = _probs([(2, 0.8), (2, 0.9), (U, 0.9), (3, 0.8)])
+    report = evaluate.Report("t", thresholds=evaluate.report_thresholds([0.85, 0.7]))
+    assert report.thresholds == (0.5, 0.7, 0.85)
+    result = report.add("test", "m", y, probs, ["s"] * 4, ["a", "b", "a", "b"])
+    at = result.metrics["at_threshold"]
+    assert at["0.7"]["per_class_recall"]["two"] == 1.0 and at["0.7"]["unknown_accepted"] == 0.5
+    assert at["0.85"]["per_class_recall"]["two"] == 0.5 and at["0.85"]["unknown_accepted"] == 0.0
+    assert result.people["@0.85"].overall.unknown_accepted == 0.0
+    text = report.markdown()
+    assert "bal acc @0.85 | unk acc @0.85" in text
+    assert text.count("@0.7 |") == text.count("@0.85 |"), "a column pair in every table"
+    with pytest.raises(ValueError, match="outside 0-1"):
+        evaluate.report_thresholds([1.5])
+
+
+@needs_model
+def test_eval_clips_adds_the_configs_threshold(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from handd import cli
+
+    folder = tmp_path / "clips"
+    for wav in FIXTURES.glob("*.wav"):
+        label = wav.name.split("_")[0]
+        if label in LABELS:
+            (folder / label).mkdir(parents=True, exist_ok=True)
+            shutil.copy(wav, folder / label / wav.name)
+    config = tmp_path / "handd.yaml"
+    config.write_text("decision:\n  threshold: 0.85\n")
+    out = str(tmp_path / "out")
+    base = ["eval", "clips", str(folder), "--model", str(KWS), "--out", out]
+    assert cli.main([*base, "--config", str(config), "--threshold", "0.6"]) == 0
+    text = capsys.readouterr().out
+    assert "bal acc @0.85" in text and "bal acc @0.6 " in text and "bal acc @0.7" in text
+    config.write_text("decision: [threshold\n")
+    assert cli.main([*base, "--config", str(config)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "malformed YAML" in err[0] and err[0].startswith("handd eval clips: ")
+    assert cli.main([*base, "--threshold", "1.5"]) == 2
+    assert "--threshold 1.5 is outside 0-1" in capsys.readouterr().err
+
+
 def test_eval_clips_refuses_a_folder_without_clips(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -359,6 +359,8 @@ class Report:
     history: dict[str, list[float]] | None = None
     notes: list[str] = field(default_factory=list)
     """Markdown lines of a "Training" section after the figures (e.g. what fine-tuning kept)."""
+    thresholds: tuple[float, ...] = THRESHOLDS
+    """The thresholds each result is also scored at (a column pair each), in order."""
 
     def add(
         self,
@@ -376,14 +378,14 @@ class Report:
             probs,
             list(sources),
             list(speakers),
-            metrics(y, probs),
-            people_metrics(y, probs, speakers, sources),
+            metrics(y, probs, self.thresholds),
+            people_metrics(y, probs, speakers, sources, self.thresholds),
         )
         self.results.append(result)
         return result
 
     def markdown(self) -> str:
-        rules = ["top", *(f"@{t:g}" for t in THRESHOLDS)]
+        rules = ["top", *(f"@{t:g}" for t in self.thresholds)]
         lines = [f"# Evaluation: {self.title}", ""]
         lines += [
             "Accepted = the top label is a command; at threshold t a command below t counts as unknown.",
@@ -445,10 +447,10 @@ class Report:
         lines += ["", "## Clip-counted (every clip counts once)", ""]
         lines += [
             "| split | variant | clips | balanced acc | accuracy | unknown accepted | "
-            + " | ".join(f"bal acc @{t:g} | unk acc @{t:g}" for t in THRESHOLDS)
+            + " | ".join(f"bal acc @{t:g} | unk acc @{t:g}" for t in self.thresholds)
             + " |"
         ]
-        lines += ["|---" * (6 + 2 * len(THRESHOLDS)) + "|"]
+        lines += ["|---" * (6 + 2 * len(self.thresholds)) + "|"]
         for r in self.results:
             m = r.metrics
             cells = [
@@ -459,7 +461,7 @@ class Report:
                 _pct(m["accuracy"]),
                 _pct(m["unknown_accepted"]),
             ]
-            for t in THRESHOLDS:
+            for t in self.thresholds:
                 at = m["at_threshold"][f"{t:g}"]
                 cells += [_pct(at["balanced_accuracy"]), _pct(at["unknown_accepted"])]
             lines.append("| " + " | ".join(cells) + " |")
@@ -566,13 +568,31 @@ EVAL_SEED = 0
 """The split seed of `handd eval` (``load_folder``'s default, `handd train`'s default ``--seed``)."""
 
 
+def report_thresholds(extra: Sequence[float] = ()) -> tuple[float, ...]:
+    """`THRESHOLDS` and then ``extra`` (an installation's own threshold, say), each once, in that order."""
+    chosen: list[float] = []
+    for t in (*THRESHOLDS, *extra):
+        if not 0.0 <= t <= 1.0:
+            raise ValueError(f"threshold {t:g} is outside 0-1")
+        if t not in chosen:
+            chosen.append(float(t))
+    return tuple(chosen)
+
+
 def main_clips(
-    folder: Path, models: Sequence[Path] | None, split: str, out: Path, noisy: bool = False
+    folder: Path,
+    models: Sequence[Path] | None,
+    split: str,
+    out: Path,
+    noisy: bool = False,
+    thresholds: Sequence[float] = (),
 ) -> int:
     """``handd eval clips``: each model on the chosen split of a labelled folder; markdown on stdout.
 
     With ``noisy``, each clip is scored once more over the folder's background noise at 5-30 dB SNR
     (`handd.learn.augment.noisy_window`, the same windows as the noisy rows of `handd train`'s report).
+    Every figure is given at the top label, at `THRESHOLDS` and at each of ``thresholds`` (the CLI adds
+    the config's ``decision.threshold``: the installed operating point).
     """
     from handd.learn import data
     from handd.learn.augment import noisy_window
@@ -609,7 +629,7 @@ def main_clips(
             continue
         kept.append(clip)
     y = np.array([LABELS.index(clip.label) for clip in kept], np.int64)
-    report = Report(title=f"{folder} ({split} split)")
+    report = Report(title=f"{folder} ({split} split)", thresholds=report_thresholds(thresholds))
     for model in loaded:
         # Each model gets the window length its sidecar asks for (1 s, or 1.5 s for the Whisper encoder).
         windows = [wavfile.one_second(samples, model.window_samples) for samples in recordings]

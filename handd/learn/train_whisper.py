@@ -1158,7 +1158,8 @@ def _sidecar(
             f"pretrained; its last {'block' if blocks == 1 else f'{blocks} blocks'} and ln_post"
             f" fine-tuned with the heads ({tuned.epoch} epoch{'s' if tuned.epoch > 1 else ''}"
             + (
-                f", then {100 * tuned.interpolated['keep']:g} % of the way from the weights before"
+                f"; then WiSE-FT: {1 - tuned.interpolated['keep']:g} x the weights before fine-tuning"
+                f" + {tuned.interpolated['keep']:g} x the tuned ones"
                 if tuned.interpolated
                 else ""
             )
