@@ -172,18 +172,25 @@ def test_speaker_balanced_refuses_mismatched_inputs() -> None:
 
 
 KWS = DEFAULT_MODEL.parent / "kws.tflite"
+
+
+def _labelled_folder(tmp_path: Path) -> Path:
+    """The fixture clips of the vocabulary's words, in a Speech Commands-style folder (one per label)."""
+    folder = tmp_path / "clips"
+    for wav in FIXTURES.glob("*.wav"):
+        label = wav.name.split("_")[0]
+        if label in LABELS:
+            (folder / label).mkdir(parents=True, exist_ok=True)
+            shutil.copy(wav, folder / label / wav.name)
+    return folder
+
+
 needs_model = pytest.mark.skipif(not KWS.is_file(), reason="models/kws.tflite not trained yet")
 
 
 @needs_model
 def test_eval_clips_on_a_labelled_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    folder = tmp_path / "clips"
-    for wav in FIXTURES.glob("*.wav"):
-        label = wav.name.split("_")[0]
-        if label not in LABELS:
-            continue
-        (folder / label).mkdir(parents=True, exist_ok=True)
-        shutil.copy(wav, folder / label / wav.name)
+    folder = _labelled_folder(tmp_path)
     out = tmp_path / "report"
     assert evaluate.main_clips(folder, [KWS], "all", out) == 0
     text = capsys.readouterr().out
@@ -196,12 +203,7 @@ def test_eval_clips_on_a_labelled_folder(tmp_path: Path, capsys: pytest.CaptureF
 def test_eval_clips_noisy_adds_rows_over_the_background(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    folder = tmp_path / "clips"
-    for wav in FIXTURES.glob("*.wav"):
-        label = wav.name.split("_")[0]
-        if label in LABELS:
-            (folder / label).mkdir(parents=True, exist_ok=True)
-            shutil.copy(wav, folder / label / wav.name)
+    folder = _labelled_folder(tmp_path)
     # Without background recordings there is nothing to mix: a clear refusal, not clean rows called noisy.
     assert evaluate.main_clips(folder, [KWS], "all", tmp_path / "a", noisy=True) == 2
     assert "_background_noise_" in capsys.readouterr().err
@@ -235,17 +237,10 @@ def test_report_scores_at_the_thresholds_it_is_given(tmp_path: Path) -> None:
 
 
 @needs_model
-def test_eval_clips_adds_the_configs_threshold(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_eval_clips_adds_the_configs_threshold(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from handd import cli
 
-    folder = tmp_path / "clips"
-    for wav in FIXTURES.glob("*.wav"):
-        label = wav.name.split("_")[0]
-        if label in LABELS:
-            (folder / label).mkdir(parents=True, exist_ok=True)
-            shutil.copy(wav, folder / label / wav.name)
+    folder = _labelled_folder(tmp_path)
     config = tmp_path / "handd.yaml"
     config.write_text("decision:\n  threshold: 0.85\n")
     out = str(tmp_path / "out")
