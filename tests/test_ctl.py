@@ -310,3 +310,15 @@ def test_format_status_copes_with_whatever_it_gets() -> None:
     assert "cut back, cooldown" in text and "79.0 °C ########" in text
     assert "actuator writes 5" in text
     assert "counters weird [1,2]" in text
+
+
+def test_format_status_keeps_a_long_label_apart_from_its_value() -> None:
+    status = {
+        "fault_reason": None,
+        "enrollment": {"active": False, "file": None},
+        "owner_only_mode": "off",
+    }
+    lines = ctl.format_status(status, unicode=False).splitlines()
+    assert "fault reason -" in lines
+    assert "enrollment active false, file null" in lines
+    assert "owner only mode off" in lines

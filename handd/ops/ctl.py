@@ -268,12 +268,16 @@ def format_status(status: dict[str, Any], unicode: bool = True) -> str:
 
 
 def _labelled(label: str, value: Any, width: int = 110) -> list[str]:
-    """``label`` and a value; a mapping as ``key value`` pairs wrapped under the label."""
+    """``label`` (underscores as spaces) and a value, a space apart however long the label; a mapping as
+    ``key value`` pairs wrapped under the value; ``None`` as ``-``."""
+    head = f"{label.replace('_', ' '):<8} "
+    if value is None:
+        return [f"{head}-"]
     if not isinstance(value, dict):
-        return [f"{label:<9}{_compact(value)}"]
+        return [f"{head}{_compact(value)}"]
     parts = [f"{str(key).replace('_', ' ')} {_compact(item, 40)}" for key, item in value.items()]
-    lines = textwrap.wrap(", ".join(parts), width=width - 9) or [""]
-    return [f"{label if i == 0 else '':<9}{line}" for i, line in enumerate(lines)]
+    lines = textwrap.wrap(", ".join(parts), width=width - len(head)) or [""]
+    return [f"{head if i == 0 else '':<{len(head)}}{line}" for i, line in enumerate(lines)]
 
 
 def _format_channel(channel: Any, unicode: bool) -> str:
