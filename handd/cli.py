@@ -362,6 +362,8 @@ def _devices(args: argparse.Namespace) -> int:
         where = f" ({path})" if path else ""
         if chosen:
             print(f"audio.capture.device {wanted!r}{where} picks the one marked *")
+        elif not devices:
+            print("no capture device found (is the USB microphone plugged in? `arecord -l` lists them)")
         else:
             print(f"audio.capture.device {wanted!r}{where} matches none of these capture devices")
     return 0 if any(d["chosen"] for d in devices) else 1

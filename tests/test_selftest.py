@@ -48,11 +48,13 @@ pcm.usb_mic_test {{
 """
 
 
-def _handd(tmp_path: Path, *args: str, config: str = "") -> subprocess.CompletedProcess[str]:
+def _handd(
+    tmp_path: Path, *args: str, config: str = "", asoundrc: str = ASOUNDRC
+) -> subprocess.CompletedProcess[str]:
     pytest.importorskip("pyaudio", reason="pyaudio (PortAudio bindings) is not installed")
     home = tmp_path / "home"
     home.mkdir(exist_ok=True)
-    (home / ".asoundrc").write_text(ASOUNDRC.format(zero="/dev/zero"))
+    (home / ".asoundrc").write_text(asoundrc.format(zero="/dev/zero"))
     config_file = tmp_path / "handd.yaml"
     config_file.write_text(config or "hardware: {driver: simulated}\n")
     env = {k: v for k, v in os.environ.items() if k not in ("ALSA_CONFIG_PATH", "ALSA_PCM_NAME", "AUDIODEV")}
@@ -88,6 +90,15 @@ def test_devices_fails_when_nothing_matches(tmp_path: Path) -> None:
     result = _handd(tmp_path, "devices", config=config)
     assert result.returncode == 1
     assert "matches none of these capture devices" in result.stdout and "usb_mic_test" in result.stdout
+
+
+def test_devices_says_when_there_is_no_capture_device_at_all(tmp_path: Path) -> None:
+    result = _handd(tmp_path, "devices", asoundrc="")
+    if any(line.startswith("*") or line[:5].strip().isdigit() for line in result.stdout.splitlines()):
+        pytest.skip("this machine's ALSA lists capture devices of its own")
+    assert result.returncode == 1
+    assert result.stdout.startswith("no capture device found"), result.stdout
+    assert "matches none of these" not in result.stdout
 
 
 def test_selftest_runs_the_model_and_reads_the_microphone(tmp_path: Path) -> None:
