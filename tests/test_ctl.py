@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -76,7 +77,7 @@ def test_override_word_and_numbers_release_stop_arm(server: ServerThread, hand: 
     assert code == 0 and "latched" in out
     code, out, err = run(server, "override", "two")
     assert code == 1 and out == ""
-    assert err == "handctl: handd refused: emergency stop is latched: arm first\n"
+    assert err == "handctl: handd refused override: emergency stop is latched: arm first\n"
     assert run(server, "arm")[0] == 0
     assert run(server, "disarm")[0] == 0
     assert [op for op, _ in hand.requests] == [
@@ -309,7 +310,7 @@ def test_format_status_copes_with_whatever_it_gets() -> None:
     assert "handd: fault" in text and "up 1d 01h 01m" in text
     assert "cut back, cooldown" in text and "79.0 °C ########" in text
     assert "actuator writes 5" in text
-    assert "counters weird [1,2]" in text
+    assert "counters weird 1 2" in text
 
 
 def test_format_status_keeps_a_long_label_apart_from_its_value() -> None:
@@ -320,5 +321,217 @@ def test_format_status_keeps_a_long_label_apart_from_its_value() -> None:
     }
     lines = ctl.format_status(status, unicode=False).splitlines()
     assert "fault reason -" in lines
-    assert "enrollment active false, file null" in lines
+    assert "enrollment active no, file -" in lines
     assert "owner only mode off" in lines
+
+
+# ---------------------------------------------------------------------------- what a technician reads
+# Found by running handctl against `handd run --config etc/demo.yaml` (session 14).
+
+DEMO_STATUS: dict[str, Any] = {  # the nested parts of the demo daemon's status, as it sent them
+    "state": "armed",
+    "counters": {
+        "utterances": 2,
+        "commands": 2,
+        "rejected": 0,
+        "gestures": 0,
+        "overruns": 0,
+        "i2c_errors": 0,
+        "i2c_writes": 1,
+        "log_errors": 0,
+        "records_suppressed": 0,
+    },
+    "actuator": {"codes": [0] * 8, "writes": 1, "keepalives": 0, "faulted": False, "closed": False},
+    "audio": {"silent_s": 0.073, "stall_s": 2.0, "stalled": False, "device": None},
+    "enrollment": {"active": False, "file": None, "other_voice_threshold": None},
+}
+
+
+def test_nested_values_read_as_words_with_their_units_and_no_pair_split_across_lines() -> None:
+    lines = ctl.format_status(DEMO_STATUS, unicode=False).splitlines()
+    text = "\n".join(lines)
+    # was: 'counters utterances 2, ..., log errors' / '         0, records suppressed 0'
+    assert any(line.startswith("counters ") and line.rstrip().endswith(",") for line in lines)
+    assert "log errors 0" in text and "records suppressed 0" in text
+    # was: 'audio    silent s 0.073, stall s 2.0, stalled false, device null'
+    assert "audio    silent 0.073 s, stall 2.0 s, stalled no, device -" in lines
+    # was: 'actuator codes [0,0,0,0,0,0,0,0], writes 1, keepalives 0, faulted false, closed false'
+    assert "actuator codes 0 0 0 0 0 0 0 0, writes 1, keepalives 0, faulted no, closed no" in lines
+    assert "enrollment active no, file -, other voice threshold -" in lines
+    assert "null" not in text and "false" not in text and "[" not in text
+
+
+def test_a_narrow_terminal_gets_lines_that_fit(monkeypatch: pytest.MonkeyPatch) -> None:
+    status = {**FakeHand().status(), **DEMO_STATUS}
+    status["history"] = [{"word": w, "confidence": 0.99} for w in ("three", "on", "four", "off") * 3]
+    view = ctl.LiveView(unicode=False, width=60)
+    view.update({"event": "status", "status": status})
+    for line in view.render().splitlines():
+        assert len(line) <= 60, line
+    heard = next(line for line in view.render().splitlines() if line.startswith("heard"))
+    assert heard.endswith("(newest last)")  # the oldest words were left out, none cut in half
+    monkeypatch.setenv("COLUMNS", "60")
+    out = FakeTerminal()
+    assert ctl._width(out) == 60 and ctl._width(io.StringIO()) == ctl.WIDTH
+    wrapped = ctl.format_status(status, False, 60).split("\ncounters ", 1)[1].splitlines()
+    assert all(len(line) <= 60 for line in wrapped)  # the key-value lines after the channel table
+
+
+def test_recent_events_read_as_words() -> None:
+    lines = [
+        ctl._event_line(record)
+        for record in (
+            {"event": "command", "word": "off", "confidence": 0.9793, "state": "armed"},
+            {"event": "gesture", "word": "release", "pose": [0.0, 0.0, 0.0, 0.0, 0.0], "state": "disarmed"},
+            {"event": "control", "op": "clear_fault", "state": "disarmed"},
+            {
+                "event": "refused",
+                "op": "override",
+                "reason": "override refused: 'seven' is not in the pose table",
+            },
+            {"event": "thermal_cutback", "channel": "A", "temperature_c": 101.5, "audio_t": 3.0},
+        )
+    ]
+    assert lines == [
+        "command off 98% (armed)",
+        "gesture release: pose 0.0 0.0 0.0 0.0 0.0 (disarmed)",
+        "handctl clear-fault: now disarmed",
+        "refused override: 'seven' is not in the pose table",
+        "thermal cutback channel A, temperature 101.5 °C",
+    ]
+
+
+def test_a_refusal_names_the_request_once() -> None:
+    # was: 'handd refused: override refused: stopped', 'handd refused (bad_args): history: n = ...'
+    with pytest.raises(ctl.CtlError) as caught:
+        ctl.check_reply({"ok": False, "error": "refused", "message": "override refused: stopped"}, "override")
+    assert str(caught.value) == "handd refused override: stopped" and caught.value.exit_code == 1
+    with pytest.raises(ctl.CtlError) as caught:
+        ctl.check_reply(
+            {"ok": False, "error": "bad_args", "message": "history: n = 0 is outside [1, 100]"}, "history"
+        )
+    assert str(caught.value) == "handd refused history: n = 0 is outside [1, 100]"
+    with pytest.raises(ctl.CtlError) as caught:
+        ctl.check_reply(
+            {"ok": False, "error": "refused", "message": "clear_fault refused: no fault"}, "clear_fault"
+        )
+    assert str(caught.value) == "handd refused clear-fault: no fault"
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (["history", "-n", "0"], "0 is outside 1..100"),
+        (["history", "-n", "101"], "101 is outside 1..100"),
+        (["history", "-n", "x"], "'x' is not a whole number"),
+        (
+            ["--timeout", "0", "status"],
+            "0 is outside",
+        ),  # was: 'lost the connection ... temporarily unavailable'
+        (["--timeout", "-1", "status"], "-1 is outside"),  # was: a ValueError traceback
+        (["--timeout", "nan", "status"], "nan is outside"),  # was: a ValueError traceback
+        (["enroll", "--takes", "2"], "2 is outside 3..20"),
+        (["enroll", "--free-speech", "61"], "61 is outside 0..60"),
+        (["override", "-1,0,0,0,0"], "pose[0] = -1.0 is outside [0, 1]"),  # was: 'required: POSE'
+    ],
+)
+def test_bad_arguments_are_usage_errors_without_the_daemon(
+    sock_dir: Path, args: list[str], says: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) if args[0] != "override" else contextlib.nullcontext():
+        code = ctl.main(["--socket", str(sock_dir / "nothing-here.sock"), *args], out=io.StringIO())
+        assert code == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err
+
+
+def test_bad_arguments_exit_2(sock_dir: Path) -> None:
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "handd.ops.ctl",
+            "--socket",
+            str(sock_dir / "x.sock"),
+            "--timeout",
+            "nan",
+            "ping",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+
+
+def test_a_path_that_is_not_a_socket_says_so(sock_dir: Path) -> None:
+    (sock_dir / "file").write_text("")
+    code, _, err = run(str(sock_dir / "file"), "status")
+    assert (
+        code == 3
+        and err
+        == f"handctl: {sock_dir / 'file'} is a regular file, not handd's control socket: check --socket\n"
+    )
+    code, _, err = run(str(sock_dir), "status")
+    assert code == 3 and "is a directory" in err
+
+
+@contextlib.contextmanager
+def fake_daemon(path: str, reply: bytes) -> Iterator[None]:
+    """A server that answers every connection's first line with ``reply`` (bytes as given), then closes."""
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(path)
+    listener.listen(4)
+
+    def serve() -> None:
+        while True:
+            try:
+                connection, _ = listener.accept()
+            except OSError:
+                return
+            with connection:
+                connection.recv(4096)
+                with contextlib.suppress(OSError):
+                    connection.sendall(reply)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        listener.shutdown(socket.SHUT_RDWR)
+        listener.close()
+        thread.join(timeout=5)
+
+
+def test_history_shows_at_most_n_even_when_the_daemon_sends_more(sock_dir: Path) -> None:
+    # handd 0.1's facade sent every entry it kept whatever n was: `handctl history -n 3` printed 7
+    entries = [
+        {"word": w, "confidence": 0.9, "audio_t": float(i)}
+        for i, w in enumerate(["one", "two", "three", "four", "five"])
+    ]
+    path = str(sock_dir / "d.sock")
+    with fake_daemon(path, json.dumps({"ok": True, "history": entries}).encode() + b"\n"):
+        code, out, _ = run(path, "history", "-n", "2")
+        assert code == 0 and out.splitlines() == ["      3.0 s  four 90%", "      4.0 s  five 90%"]
+        code, out, _ = run(path, "history", "-n", "2", "--json")
+        assert code == 0 and json.loads(out) == entries[-2:]
+
+
+@pytest.mark.parametrize(
+    ("args", "reply", "says"),
+    [
+        (["status"], b"x" * (3 << 20), "without a line end"),  # was: waited, then exit 3
+        (["status"], b'{"ok": true, "status": ' + b"[" * 100000 + b"]" * 100000 + b"}\n", "not JSON"),
+        (["history"], b'{"ok": true}\n', "no history list"),  # was: 'null', exit 0
+        (["thermal"], b'{"ok": true, "channels": 3}\n', "no channels list"),  # was: '{"channels":3}', exit 0
+        (["enroll", "--status"], b'{"ok": true}\n', "no enrollment object"),  # was: 'null', exit 0
+    ],
+)
+def test_a_daemon_that_replies_garbage_gets_one_line_and_exit_5(
+    sock_dir: Path, args: list[str], reply: bytes, says: str
+) -> None:
+    path = str(sock_dir / "g.sock")
+    with fake_daemon(path, reply):
+        code, out, err = run(path, "--timeout", "2", *args)
+    assert code == 5 and out == ""
+    assert err.startswith("handctl: ") and err.count("\n") == 1 and says in err

@@ -19,8 +19,9 @@ group handd (or root).
 exit codes:
   0  done
   1  the daemon refused the request; its reason is printed
-  2  usage error (unknown command, a malformed POSE)
-  3  the daemon is not reachable: no socket, nobody listening, no reply, or it went away
+  2  usage error (unknown command, a malformed POSE, an option out of range)
+  3  the daemon is not reachable: no socket (or the path is not one), nobody listening, no reply, or it
+     went away
   4  permission denied: the socket's file mode, or the daemon's check of who you are
   5  the daemon's reply is not the control protocol
 """
@@ -33,15 +34,17 @@ import errno
 import json
 import math
 import os
+import re
+import shutil
 import socket
+import stat
 import sys
-import textwrap
 import time
 from collections.abc import Iterator, Sequence
 from typing import Any, TextIO
 
 from handd.errors import ControlError
-from handd.ops.control import parse_pose
+from handd.ops.control import ENROLL_MAX_FREE_SPEECH_S, ENROLL_TAKES, HISTORY_MAX, parse_pose
 from handd.vocabulary import FINGERS
 
 DEFAULT_SOCKET = "/run/handd/control.sock"
@@ -53,6 +56,12 @@ EXIT_PERMISSION = 4
 EXIT_PROTOCOL = 5
 PERMISSION_HINT = "join the group handd (sudo usermod -aG handd $USER, then log in again) or use sudo"
 REDRAW_EVERY_S = 0.1
+NEGATIVE_POSE = re.compile(r"-[0-9.][0-9.,eE+-]*")
+MAX_REPLY_BYTES = 1 << 20
+"""A reply or record line longer than this is not the protocol (a status is a few kB): never buffered on."""
+WIDTH = 110
+"""Columns of the human-readable output when it does not go to a terminal."""
+MIN_WIDTH = 40
 
 
 class CtlError(Exception):
@@ -97,10 +106,15 @@ class Connection:
             if not chunk:
                 raise CtlError(EXIT_UNREACHABLE, "handd closed the connection")
             self._buffer += chunk
+            if b"\n" not in self._buffer and len(self._buffer) > MAX_REPLY_BYTES:
+                raise CtlError(
+                    EXIT_PROTOCOL,
+                    f"handd sent more than {MAX_REPLY_BYTES} bytes without a line end: {self._buffer[:40]!r}",
+                )
         line, self._buffer = self._buffer.split(b"\n", 1)
         try:
             reply = json.loads(line)
-        except ValueError:
+        except (ValueError, RecursionError):  # RecursionError: arrays nested thousands deep
             raise CtlError(EXIT_PROTOCOL, f"handd sent something that is not JSON: {line[:80]!r}") from None
         if not isinstance(reply, dict):
             raise CtlError(EXIT_PROTOCOL, f"handd sent {type(reply).__name__}, not an object")
@@ -112,7 +126,7 @@ class Connection:
         reply = self.receive()
         if reply is None:
             raise CtlError(EXIT_UNREACHABLE, f"no reply from handd on {self.path}")
-        return check_reply(reply)
+        return check_reply(reply, str(request.get("op", "")))
 
     def close(self) -> None:
         self.sock.close()
@@ -126,27 +140,53 @@ def connect_error(path: str, error: OSError) -> CtlError:
         return CtlError(
             EXIT_UNREACHABLE, f"no control socket at {path}: is handd running? (systemctl status handd)"
         )
-    if error.errno == errno.ECONNREFUSED:
+    if error.errno in (errno.ECONNREFUSED, errno.ENOTSOCK):
+        kind = _file_kind(path)
+        if kind != "socket":
+            return CtlError(EXIT_UNREACHABLE, f"{path} is {kind}, not handd's control socket: check --socket")
         return CtlError(EXIT_UNREACHABLE, f"nobody is listening on {path}: handd is not running")
     if isinstance(error, TimeoutError):
         return CtlError(EXIT_UNREACHABLE, f"handd did not accept the connection on {path}")
     return CtlError(EXIT_UNREACHABLE, f"cannot connect to {path}: {error.strerror or error}")
 
 
-def check_reply(reply: dict[str, Any]) -> dict[str, Any]:
+def _file_kind(path: str) -> str:
+    """What is at ``path``, for a message: ``socket``, ``a regular file``, ``a directory``, ..."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return "socket"  # gone since the connect, or not ours to see: say no more than connect() did
+    if stat.S_ISSOCK(mode):
+        return "socket"
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    return "a regular file" if stat.S_ISREG(mode) else "a special file"
+
+
+def check_reply(reply: dict[str, Any], op: str = "the request") -> dict[str, Any]:
+    """The reply when ok; else CtlError, one line naming the request and the daemon's reason."""
     ok = reply.get("ok")
     if ok is True:
         return reply
     if ok is not False:
         raise CtlError(EXIT_PROTOCOL, f"handd's reply has no ok field: {json.dumps(reply)[:120]}")
     code = str(reply.get("error", "error"))
-    message = str(reply.get("message", "")) or code
+    message = _reason(op, reply.get("message") or code.replace("_", " "))
+    command = op.replace("_", "-")
     if code == "permission_denied":
         raise CtlError(EXIT_PERMISSION, f"handd refused: {message}: {PERMISSION_HINT}")
-    raise CtlError(
-        EXIT_REFUSED,
-        f"handd refused: {message}" if code == "refused" else f"handd refused ({code}): {message}",
-    )
+    if code == "internal_error":
+        raise CtlError(EXIT_REFUSED, f"handd failed on {command}: {message} (journalctl -u handd has more)")
+    raise CtlError(EXIT_REFUSED, f"handd refused {command}: {message}")
+
+
+def _reason(op: str, message: Any) -> str:
+    """The daemon's reason without the op it repeats (``override refused: stopped``: ``stopped``)."""
+    text = message if isinstance(message, str) else _compact(message, 100)
+    for prefix in (f"{op} refused: ", f"{op}: "):
+        if op and text.startswith(prefix) and len(text) > len(prefix):
+            return text[len(prefix) :]
+    return text or "no reason given"
 
 
 def parse_pose_arg(text: str) -> str | list[float]:
@@ -217,8 +257,9 @@ def _word(entry: Any) -> str:
 SHOWN = {"state", "pose", "last_command", "history", "channels", "counters", "uptime_s", "model", "audio_t"}
 
 
-def format_status(status: dict[str, Any], unicode: bool = True) -> str:
-    """The status object for a person. Every key is shown; the known ones laid out, the rest as JSON."""
+def format_status(status: dict[str, Any], unicode: bool = True, width: int = WIDTH) -> str:
+    """The status object for a person. Every key is shown; the known ones laid out, the rest as
+    ``key value`` pairs wrapped at ``width`` columns."""
     lines = []
     head = [f"handd: {status.get('state', '?')}"]
     if status.get("model"):
@@ -253,7 +294,10 @@ def format_status(status: dict[str, Any], unicode: bool = True) -> str:
 
     history = status.get("history")
     if isinstance(history, list) and history:
-        lines.append(f"{'heard':<9}" + ", ".join(_word(entry) for entry in history[-8:]) + "  (newest last)")
+        heard = [_word(entry) for entry in history[-8:]]
+        while len(heard) > 1 and 9 + len(", ".join(heard)) + 14 > width:
+            heard.pop(0)  # the oldest go first: the line fits, and no word is cut
+        lines.append(f"{'heard':<9}" + ", ".join(heard) + "  (newest last)")
 
     channels = status.get("channels")
     if isinstance(channels, list) and channels:
@@ -263,20 +307,56 @@ def format_status(status: dict[str, Any], unicode: bool = True) -> str:
 
     for key, value in status.items():
         if key == "counters" or key not in SHOWN:
-            lines.extend(_labelled(key, value))
+            lines.extend(_labelled(key, value, width))
     return "\n".join(lines)
 
 
-def _labelled(label: str, value: Any, width: int = 110) -> list[str]:
-    """``label`` (underscores as spaces) and a value, a space apart however long the label; a mapping as
-    ``key value`` pairs wrapped under the value; ``None`` as ``-``."""
-    head = f"{label.replace('_', ' '):<8} "
+UNITS = (("_dbfs", "dBFS"), ("_ms", "ms"), ("_hz", "Hz"), ("_s", "s"), ("_c", "°C"), ("_v", "V"))
+"""Key suffixes that name a unit (STYLE.md: units live in names): shown after the value, not in the label."""
+
+
+def _plain(value: Any, limit: int = 40) -> str:
+    """A value as words: ``None`` as ``-``, booleans as yes/no, a list of numbers space-separated (of
+    strings, ``; ``-separated), anything else as compact JSON."""
     if value is None:
-        return [f"{head}-"]
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, list) and all(
+        item is None or isinstance(item, str | int | float | bool) for item in value
+    ):
+        separator = "; " if any(isinstance(item, str) for item in value) else " "
+        return _compact(separator.join(_plain(item) for item in value) or "none", limit)
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    return _compact(value, limit)
+
+
+def _named(key: Any, value: Any, limit: int = 40) -> tuple[str, str]:
+    """A key as words and its value, the key's unit suffix moved after the value (``stall_s`` 2.0:
+    ``stall``, ``2.0 s``)."""
+    name = str(key)
+    for suffix, unit in UNITS:
+        if name.endswith(suffix) and len(name) > len(suffix) and _number(value) is not None:
+            return name.removesuffix(suffix).replace("_", " "), f"{_plain(value, limit)} {unit}"
+    return name.replace("_", " "), _plain(value, limit)
+
+
+def _labelled(label: str, value: Any, width: int = WIDTH) -> list[str]:
+    """``label`` (underscores as spaces) and a value, a space apart however long the label; a mapping as
+    ``key value`` pairs wrapped under the value, a pair never split across lines; ``None`` as ``-``."""
     if not isinstance(value, dict):
-        return [f"{head}{_compact(value)}"]
-    parts = [f"{str(key).replace('_', ' ')} {_compact(item, 40)}" for key, item in value.items()]
-    lines = textwrap.wrap(", ".join(parts), width=width - len(head)) or [""]
+        name, text = _named(label, value, 100)
+        return [f"{name:<8} {text}"]
+    head = f"{label.replace('_', ' '):<8} "
+    parts = [" ".join(_named(key, item)) for key, item in value.items()] or ["-"]
+    lines: list[str] = []
+    for i, part in enumerate(parts):
+        piece = part + ("," if i < len(parts) - 1 else "")
+        if lines and len(lines[-1]) + 1 + len(piece) <= width - len(head):
+            lines[-1] += " " + piece
+        else:
+            lines.append(piece)
     return [f"{head if i == 0 else '':<{len(head)}}{line}" for i, line in enumerate(lines)]
 
 
@@ -312,18 +392,34 @@ def _event_line(record: dict[str, Any]) -> str:
         if record.get("word"):
             return f"{heard} -> {record['word']}"
         return heard + (f", rejected ({record['rejected']})" if record.get("rejected") else "")
-    details = {k: v for k, v in record.items() if k not in ("event", "audio_t", "ts", "level")}
-    return f"{event} {_compact(details, 70)}"
+    if event == "command":
+        return f"command {_word(record)}" + (f" ({record['state']})" if record.get("state") else "")
+    if event == "gesture":
+        pose = record.get("pose")
+        shown = _plain(pose) if isinstance(pose, list) else "?"
+        return f"gesture {record.get('word', '?')}: pose {shown}" + (
+            f" ({record['state']})" if record.get("state") else ""
+        )
+    if event == "control":
+        return f"handctl {str(record.get('op', '?')).replace('_', '-')}: now {record.get('state', '?')}"
+    if event == "refused":
+        op = str(record.get("op", "?"))
+        return f"refused {op.replace('_', '-')}: {_reason(op, record.get('reason'))}"
+    details = [
+        " ".join(_named(k, v, 30)) for k, v in record.items() if k not in ("event", "audio_t", "ts", "level")
+    ]
+    return _compact(" ".join([event.replace("_", " "), ", ".join(details)]).rstrip(), 100)
 
 
 class LiveView:
     """What `handctl watch` shows on a terminal: the last status snapshot, updated by each record."""
 
-    def __init__(self, unicode: bool = True) -> None:
+    def __init__(self, unicode: bool = True, width: int = WIDTH) -> None:
         self.status: dict[str, Any] = {}
         self.events: list[str] = []
         self.dropped = 0
         self.unicode = unicode
+        self.width = width
 
     def update(self, record: dict[str, Any]) -> None:
         event = record.get("event")
@@ -363,12 +459,22 @@ class LiveView:
                 channel["code"] = record.get("code")
 
     def render(self) -> str:
-        text = format_status(self.status, self.unicode) if self.status else "waiting for handd..."
+        """The frame, every line cut to the terminal's width: a line the terminal wrapped would push the
+        frame down at each redraw."""
+        text = format_status(self.status, self.unicode, self.width) if self.status else "waiting for handd..."
         if self.events:
             text += "\nrecent\n" + "\n".join(f"  {line}" for line in self.events)
         if self.dropped:
             text += f"\n({self.dropped} records dropped: this terminal did not keep up)"
-        return text + "\n\nCtrl-C to leave"
+        text += "\n\nCtrl-C to leave"
+        return "\n".join(line[: self.width] for line in text.split("\n"))
+
+
+def _width(out: TextIO) -> int:
+    """Columns to lay the output out in: the terminal's (COLUMNS, else its size), WIDTH when not on one."""
+    if not out.isatty():
+        return WIDTH
+    return max(shutil.get_terminal_size((WIDTH, 24)).columns, MIN_WIDTH)
 
 
 def _unicode_ok(stream: TextIO) -> bool:
@@ -385,7 +491,7 @@ def _cmd_status(connection: Connection, args: argparse.Namespace, out: TextIO) -
     if args.json:
         print(json.dumps(status, separators=(",", ":")), file=out)
     else:
-        print(format_status(status, _unicode_ok(out)), file=out)
+        print(format_status(status, _unicode_ok(out), _width(out)), file=out)
     return EXIT_OK
 
 
@@ -398,7 +504,7 @@ def _cmd_watch(connection: Connection, args: argparse.Namespace, out: TextIO) ->
             if record is not None:
                 print(json.dumps(record, separators=(",", ":")), file=out, flush=True)
         return EXIT_OK
-    view = LiveView(_unicode_ok(out))
+    view = LiveView(_unicode_ok(out), _width(out))
     connection.sock.settimeout(REDRAW_EVERY_S)
     out.write("\x1b[?25l")  # hide the cursor while redrawing
     try:
@@ -457,7 +563,9 @@ def _report(reply: dict[str, Any], op: str, out: TextIO) -> int:
 def _cmd_thermal(connection: Connection, args: argparse.Namespace, out: TextIO) -> int:
     reply = connection.ask({"op": "thermal"})
     channels = reply.get("channels")
-    if args.json or not isinstance(channels, list):
+    if not isinstance(channels, list):
+        raise CtlError(EXIT_PROTOCOL, "handd's thermal reply has no channels list")
+    if args.json:
         print(json.dumps({k: v for k, v in reply.items() if k != "ok"}, separators=(",", ":")), file=out)
     else:
         print(format_status({"channels": channels}, _unicode_ok(out)).split("\n", 1)[-1], file=out)
@@ -467,7 +575,10 @@ def _cmd_thermal(connection: Connection, args: argparse.Namespace, out: TextIO) 
 def _cmd_history(connection: Connection, args: argparse.Namespace, out: TextIO) -> int:
     reply = connection.ask({"op": "history", "n": args.n})
     history = reply.get("history")
-    if args.json or not isinstance(history, list):
+    if not isinstance(history, list):
+        raise CtlError(EXIT_PROTOCOL, "handd's history reply has no history list")
+    history = history[-args.n :]  # the daemon may send more than asked (handd 0.1 sent all it kept)
+    if args.json:
         print(json.dumps(history, separators=(",", ":")), file=out)
         return EXIT_OK
     if not history:
@@ -494,7 +605,9 @@ def _cmd_enroll(connection: Connection, args: argparse.Namespace, out: TextIO) -
     if args.status:
         reply = connection.ask({"op": "enroll", "action": "status"})
         enrollment = reply.get("enrollment")
-        if args.json or not isinstance(enrollment, dict):
+        if not isinstance(enrollment, dict):
+            raise CtlError(EXIT_PROTOCOL, "handd's enroll status reply has no enrollment object")
+        if args.json:
             print(json.dumps(enrollment, separators=(",", ":")), file=out)
         else:
             print(format_enrollment(enrollment), file=out)
@@ -612,6 +725,21 @@ def _follow_enrollment(watch: Connection, out: TextIO) -> int:
             raise CtlError(EXIT_UNREACHABLE, "handd stopped during the enrollment")
 
 
+def _bounded(kind: type, low: float, high: float, what: str) -> Any:
+    """An argparse type: a number of ``kind`` in [low, high] (a usage error, exit 2, names the range)."""
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if not (math.isfinite(value) and low <= value <= high):
+            raise argparse.ArgumentTypeError(f"{text} is outside {low:g}..{high:g}")
+        return value
+
+    return parse
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="handctl", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -619,7 +747,12 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--socket", default=None, help=f"control socket (default $HANDD_SOCKET, else {DEFAULT_SOCKET})"
     )
-    parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a reply (default 5)")
+    parser.add_argument(
+        "--timeout",
+        type=_bounded(float, 0.001, 86400.0, "a number of seconds"),
+        default=5.0,
+        help="seconds to wait for a reply (default 5)",
+    )
     sub = parser.add_subparsers(metavar="COMMAND")
 
     status = sub.add_parser("status", help="state, pose, channels, last words, counters")
@@ -643,7 +776,12 @@ def _parser() -> argparse.ArgumentParser:
     thermal.add_argument("--json", action="store_true")
     thermal.set_defaults(func=_cmd_thermal)
     history = sub.add_parser("history", help="the last words heard")
-    history.add_argument("-n", type=int, default=10, help="how many (1..100, default 10)")
+    history.add_argument(
+        "-n",
+        type=_bounded(int, 1, HISTORY_MAX, "a whole number"),
+        default=10,
+        help="how many (1..100, default 10)",
+    )
     history.add_argument("--json", action="store_true")
     history.set_defaults(func=_cmd_history)
     sub.add_parser("ping", help="is handd there?").set_defaults(func=_cmd_ping)
@@ -653,11 +791,21 @@ def _parser() -> argparse.ArgumentParser:
     which.add_argument("--reset", action="store_true", help="delete the enrollment")
     enroll.add_argument("--json", action="store_true", help="--status as one JSON line")
     enroll.add_argument("--words", default=None, help="comma-separated words to enroll (default: all)")
-    enroll.add_argument("--takes", type=int, default=None, help="takes per word (3..20, default 5)")
-    enroll.add_argument("--free-speech", type=float, default=None, help="seconds of free speech")
+    enroll.add_argument(
+        "--takes",
+        type=_bounded(int, *ENROLL_TAKES, "a whole number"),
+        default=None,
+        help="takes per word (3..20, default 5)",
+    )
+    enroll.add_argument(
+        "--free-speech",
+        type=_bounded(float, 0.0, ENROLL_MAX_FREE_SPEECH_S, "a number of seconds"),
+        default=None,
+        help="seconds of free speech (0..60)",
+    )
     enroll.add_argument(
         "--enroll-timeout",
-        type=float,
+        type=_bounded(float, 0.001, 86400.0, "a number of seconds"),
         default=120.0,
         help="seconds without progress before giving up (default 120)",
     )
@@ -668,9 +816,21 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _pose_not_an_option(argv: Sequence[str]) -> list[str]:
+    """``override -1,0,0,0,0`` as a POSE (out of range, said so), not as an unknown option: argparse
+    takes a word starting with ``-`` for an option unless it is one plain negative number."""
+    words = list(argv)
+    for i, word in enumerate(words[:-1]):
+        if word == "override" and (i == 0 or words[i - 1] not in ("--socket", "--timeout")):
+            if NEGATIVE_POSE.fullmatch(words[i + 1]):
+                words.insert(i + 1, "--")
+            break
+    return words
+
+
 def main(argv: Sequence[str] | None = None, out: TextIO | None = None) -> int:
     parser = _parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_pose_not_an_option(sys.argv[1:] if argv is None else argv))
     stream = out or sys.stdout
     if not hasattr(args, "func"):
         parser.print_help(sys.stderr)
