@@ -433,6 +433,7 @@ def test_a_refusal_names_the_request_once() -> None:
         (["enroll", "--takes", "2"], "2 is outside 3..20"),
         (["enroll", "--free-speech", "61"], "61 is outside 0..60"),
         (["override", "-1,0,0,0,0"], "pose[0] = -1.0 is outside [0, 1]"),  # was: 'required: POSE'
+        (["enroll", "--words", "one,TWO"], "'TWO' is not a lowercase word"),  # was: refused by handd, exit 1
     ],
 )
 def test_bad_arguments_are_usage_errors_without_the_daemon(
@@ -535,3 +536,66 @@ def test_a_daemon_that_replies_garbage_gets_one_line_and_exit_5(
         code, out, err = run(path, "--timeout", "2", *args)
     assert code == 5 and out == ""
     assert err.startswith("handctl: ") and err.count("\n") == 1 and says in err
+
+
+class Replayed:
+    """A watch connection that hands out the given records, as `_follow_enrollment` reads them."""
+
+    def __init__(self, records: list[dict[str, Any]]) -> None:
+        self.records = iter(records)
+
+    def receive(self) -> dict[str, Any] | None:
+        return next(self.records)
+
+
+def test_a_guided_enrollment_reads_as_words() -> None:
+    out = io.StringIO()
+    records = [
+        {"event": "enroll_prompt", "word": "one", "take": 1, "takes": 3},
+        {"event": "enroll_level", "level_dbfs": -30.0},
+        {"event": "enroll_take", "word": "one", "accepted": False, "reason": "clipped", "level_dbfs": -0.1,
+         "heard": "one", "confidence": 0.97},
+        {"event": "enroll_take", "word": "one", "accepted": True, "reason": "ok", "level_dbfs": -12.3,
+         "heard": "one", "confidence": 0.99},
+        {"event": "enroll_skipped", "word": "three"},
+        {"event": "enroll_prompt", "word": None, "free_speech_s": 5.0},
+        {"event": "enroll_free_speech", "seconds": 2.5, "needed": 5.0},
+        {"event": "enroll_done", "file": "/var/lib/handd/enrollment.npz", "words": {"one": 3, "two": 3},
+         "skipped": ["three"]},
+    ]  # fmt: skip
+    assert ctl._follow_enrollment(Replayed(records), out) == 0  # type: ignore[arg-type]
+    assert out.getvalue().splitlines() == [
+        'say "one"  (take 1 of 3)',
+        "  again: clipped: speak a little further from the microphone (heard one 97%, peak -0.1 dBFS)",
+        "  ok (heard one 99%, peak -12.3 dBFS)",
+        "  three: too few good takes; it keeps the general model",
+        "now talk freely for 5 seconds (anything but the command words)",
+        "  free speech 2.5 of 5 s",  # was: '  2.5 of 5.0 s'
+        # was: 'enrollment saved to /var/lib/handd/enrollment.npz: {"one":3,"two":3}'
+        "enrollment saved to /var/lib/handd/enrollment.npz: takes one 3, two 3; three kept the general model",
+    ]
+
+
+def test_enroll_status_lines_up_its_values() -> None:
+    text = ctl.format_enrollment(
+        {
+            "active": True,
+            "model": "whisper",
+            "created": "2026-12-21T12:00:00Z",
+            "words": {"one": 3, "two": 5},
+            "voice_profile": True,
+            "voice_encoder": "ge2e",
+            "owner_only": "off",
+            "other_voice": "on: 0.99 below which a command must be in the wearer's voice",
+            "file": "/var/lib/handd/enrollment.npz",
+        }
+    )
+    lines = text.splitlines()
+    assert lines[0] == "enrollment active for model whisper, made 2026-12-21T12:00:00Z"
+    assert lines[1:] == [
+        "takes        one 3, two 5",
+        "voice        profile (ge2e)",
+        "owner-only   off",  # was: 'owner-only off' beside 'takes    one 3, two 5'
+        "other voices on: 0.99 below which a command must be in the wearer's voice",
+        "file         /var/lib/handd/enrollment.npz",
+    ]

@@ -44,7 +44,14 @@ from collections.abc import Iterator, Sequence
 from typing import Any, TextIO
 
 from handd.errors import ControlError
-from handd.ops.control import ENROLL_MAX_FREE_SPEECH_S, ENROLL_TAKES, HISTORY_MAX, parse_pose
+from handd.ops.control import (
+    ENROLL_MAX_FREE_SPEECH_S,
+    ENROLL_MAX_WORDS,
+    ENROLL_TAKES,
+    HISTORY_MAX,
+    WORD_PATTERN,
+    parse_pose,
+)
 from handd.vocabulary import FINGERS
 
 DEFAULT_SOCKET = "/run/handd/control.sock"
@@ -620,25 +627,36 @@ def _cmd_enroll(connection: Connection, args: argparse.Namespace, out: TextIO) -
 
 
 def format_enrollment(enrollment: dict[str, Any]) -> str:
-    """``handctl enroll --status`` for a person."""
+    """``handctl enroll --status`` for a person: one ``label value`` line each, the values in one column."""
     if not enrollment.get("active"):
         text = "no enrollment: the general model alone"
         if enrollment.get("problem"):
             text += f" ({enrollment['problem']})"
-        return text + f"\nowner-only {enrollment.get('owner_only', 'off')}"
-    words = enrollment.get("words")
-    taken = ", ".join(f"{w} {n}" for w, n in words.items()) if isinstance(words, dict) else _compact(words)
+        return text + f"\n{'owner-only':<13}{_plain(enrollment.get('owner_only', 'off'), 100)}"
     encoder = enrollment.get("voice_encoder")
     voice = f"profile ({encoder})" if enrollment.get("voice_profile") else "no profile"
-    lines = [
-        f"enrollment active for model {enrollment.get('model', '?')}, made {enrollment.get('created', '?')}",
-        f"takes    {taken}",
-        f"voice    {voice}",
-        f"owner-only {enrollment.get('owner_only', 'off')}",
-        *([f"other voices {enrollment['other_voice']}"] if enrollment.get("other_voice") else []),
-        f"file     {enrollment.get('file')}",
+    rows = [
+        ("takes", _takes(enrollment.get("words"))),
+        ("voice", voice),
+        ("owner-only", _plain(enrollment.get("owner_only", "off"), 100)),
+        *(
+            [("other voices", _plain(enrollment["other_voice"], 100))]
+            if enrollment.get("other_voice")
+            else []
+        ),
+        ("file", _plain(enrollment.get("file"), 200)),
     ]
-    return "\n".join(lines)
+    head = (
+        f"enrollment active for model {enrollment.get('model', '?')}, made {enrollment.get('created', '?')}"
+    )
+    return "\n".join([head, *(f"{label:<13}{value}" for label, value in rows)])
+
+
+def _takes(words: Any) -> str:
+    """``{"one": 3, "two": 5}`` as ``one 3, two 5``."""
+    if not isinstance(words, dict):
+        return _plain(words, 100)
+    return ", ".join(f"{word} {_plain(n)}" for word, n in words.items()) or "none"
 
 
 def guided_enrollment(connection: Connection, args: argparse.Namespace, out: TextIO) -> int:
@@ -648,7 +666,7 @@ def guided_enrollment(connection: Connection, args: argparse.Namespace, out: Tex
         watch.ask({"op": "watch"})  # subscribed before the start, so no prompt is missed
         request: dict[str, Any] = {"op": "enroll", "action": "start"}
         if args.words:
-            request["words"] = [w.strip() for w in args.words.split(",") if w.strip()]
+            request["words"] = args.words
         if args.takes is not None:
             request["takes"] = args.takes
         if args.free_speech is not None:
@@ -703,8 +721,9 @@ def _follow_enrollment(watch: Connection, out: TextIO) -> int:
                     file=out,
                 )
         elif event == "enroll_take":
-            heard = f"heard {record.get('heard')} {(_number(record.get('confidence')) or 0.0):.0%}"
-            loudness = f"{record.get('level_dbfs')} dBFS"
+            heard = f"heard {_plain(record.get('heard'))} {(_number(record.get('confidence')) or 0.0):.0%}"
+            level = _number(record.get("level_dbfs"))
+            loudness = f"peak {level:.1f} dBFS" if level is not None else "peak -"
             if record.get("accepted"):
                 print(f"  ok ({heard}, {loudness})", file=out)
             else:
@@ -713,13 +732,19 @@ def _follow_enrollment(watch: Connection, out: TextIO) -> int:
         elif event == "enroll_skipped":
             print(f"  {record.get('word')}: too few good takes; it keeps the general model", file=out)
         elif event == "enroll_free_speech":
-            print(f"  {record.get('seconds')} of {record.get('needed')} s", file=out)
+            seconds, needed = _number(record.get("seconds")), _number(record.get("needed"))
+            if seconds is not None and needed is not None:
+                print(f"  free speech {seconds:.1f} of {needed:g} s", file=out)
         elif event == "enroll_done":
-            words = record.get("words", {})
-            print(f"enrollment saved to {record.get('file')}: {_compact(words)}", file=out)
+            text = f"enrollment saved to {record.get('file')}: takes {_takes(record.get('words'))}"
+            skipped = record.get("skipped")
+            if isinstance(skipped, list) and skipped:
+                text += f"; {', '.join(map(str, skipped))} kept the general model"
+            print(text, file=out)
             return EXIT_OK
         elif event in ("enroll_failed", "enroll_cancelled"):
-            print(f"enrollment {event.removeprefix('enroll_')}: {record.get('message', '')}", file=out)
+            why = record.get("message") or ("cancelled" if event == "enroll_cancelled" else "no reason given")
+            print(f"enrollment {event.removeprefix('enroll_')}: {why}", file=out)
             return EXIT_REFUSED
         elif event == "stopped":
             raise CtlError(EXIT_UNREACHABLE, "handd stopped during the enrollment")
@@ -738,6 +763,17 @@ def _bounded(kind: type, low: float, high: float, what: str) -> Any:
         return value
 
     return parse
+
+
+def _enroll_words(text: str) -> list[str]:
+    """``--words one,two``: 1..16 lowercase words, as the control protocol takes them."""
+    words = [word.strip() for word in text.split(",") if word.strip()]
+    bad = [word for word in words if not WORD_PATTERN.fullmatch(word)]
+    if bad:
+        raise argparse.ArgumentTypeError(f"{bad[0]!r} is not a lowercase word")
+    if not 1 <= len(words) <= ENROLL_MAX_WORDS:
+        raise argparse.ArgumentTypeError(f"give 1..{ENROLL_MAX_WORDS} words, comma-separated")
+    return words
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -790,7 +826,12 @@ def _parser() -> argparse.ArgumentParser:
     which.add_argument("--status", action="store_true", help="the enrollment in use")
     which.add_argument("--reset", action="store_true", help="delete the enrollment")
     enroll.add_argument("--json", action="store_true", help="--status as one JSON line")
-    enroll.add_argument("--words", default=None, help="comma-separated words to enroll (default: all)")
+    enroll.add_argument(
+        "--words",
+        type=_enroll_words,
+        default=None,
+        help="comma-separated words to enroll (default: all)",
+    )
     enroll.add_argument(
         "--takes",
         type=_bounded(int, *ENROLL_TAKES, "a whole number"),
