@@ -118,3 +118,14 @@ def test_the_selftest_unit_verifies(tmp_path: Path) -> None:
     )  # fmt: skip
     complaints = [line for line in (result.stdout + result.stderr).splitlines() if "handd-selftest" in line]
     assert result.returncode == 0 and complaints == [], result.stdout + result.stderr
+
+
+def test_the_installers_commands_fail_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert unit.main(["selftest-unit", str(tmp_path / "missing.service")]) == 1  # was: a traceback
+    assert capsys.readouterr().err == (
+        f"python -m handd.ops.unit: cannot read {tmp_path / 'missing.service'}: No such file or directory\n"
+    )
+    with pytest.raises(SystemExit) as usage:  # was: a drop-in allowing /dev/i2c--1
+        unit.main(["i2c-drop-in", "-1", "/etc/handd/handd.yaml"])
+    assert usage.value.code == 2
+    assert "'-1' is not an I2C bus number" in capsys.readouterr().err

@@ -302,7 +302,7 @@ def format_status(status: dict[str, Any], unicode: bool = True, width: int = WID
     history = status.get("history")
     if isinstance(history, list) and history:
         heard = [_word(entry) for entry in history[-8:]]
-        while len(heard) > 1 and 9 + len(", ".join(heard)) + 14 > width:
+        while len(heard) > 1 and 9 + len(", ".join(heard)) + len("  (newest last)") > width:
             heard.pop(0)  # the oldest go first: the line fits, and no word is cut
         lines.append(f"{'heard':<9}" + ", ".join(heard) + "  (newest last)")
 

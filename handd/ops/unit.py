@@ -143,6 +143,13 @@ def selftest_unit(service_text: str) -> str:
     return "\n".join([*header, *out]) + "\n"
 
 
+def _bus_number(text: str) -> int:
+    """BUS on the command line: N of /dev/i2c-N, a whole number from 0."""
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"{text!r} is not an I2C bus number (N of /dev/i2c-N)")
+    return int(text)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """For the installer: ``python -m handd.ops.unit selftest-unit UNIT`` / ``i2c-drop-in BUS CONFIG``."""
     parser = argparse.ArgumentParser(prog="python -m handd.ops.unit")
@@ -150,11 +157,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     selftest = sub.add_parser("selftest-unit")
     selftest.add_argument("service", type=Path)
     drop_in = sub.add_parser("i2c-drop-in")
-    drop_in.add_argument("bus", type=int)
+    drop_in.add_argument("bus", type=_bus_number)
     drop_in.add_argument("config")
     args = parser.parse_args(argv)
     if args.what == "selftest-unit":
-        sys.stdout.write(selftest_unit(args.service.read_text()))
+        try:
+            service = args.service.read_text()
+        except OSError as error:  # one line for the installer's log, not a traceback
+            print(f"{parser.prog}: cannot read {args.service}: {error.strerror or error}", file=sys.stderr)
+            return 1
+        sys.stdout.write(selftest_unit(service))
     else:
         sys.stdout.write(i2c_drop_in(args.bus, args.config))
     return 0
