@@ -370,6 +370,11 @@ def test_a_narrow_terminal_gets_lines_that_fit(monkeypatch: pytest.MonkeyPatch) 
         assert len(line) <= 60, line
     heard = next(line for line in view.render().splitlines() if line.startswith("heard"))
     assert heard.endswith("(newest last)")  # the oldest words were left out, none cut in half
+    for width in range(40, 121):  # format_status alone, before the view cuts anything
+        heard = next(
+            line for line in ctl.format_status(status, False, width).splitlines() if line.startswith("heard")
+        )
+        assert len(heard) <= width, (width, heard)
     monkeypatch.setenv("COLUMNS", "60")
     out = FakeTerminal()
     assert ctl._width(out) == 60 and ctl._width(io.StringIO()) == ctl.WIDTH
