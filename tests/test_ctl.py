@@ -604,3 +604,19 @@ def test_enroll_status_lines_up_its_values() -> None:
         "other voices on: 0.99 below which a command must be in the wearer's voice",
         "file         /var/lib/handd/enrollment.npz",
     ]
+
+
+def test_guided_enrollment_copes_with_odd_records() -> None:
+    out = io.StringIO()
+    records = [
+        {"event": "enroll_prompt", "word": None, "free_speech_s": "x"},  # was: a ValueError traceback
+        {"event": "enroll_take", "accepted": False, "confidence": "x", "level_dbfs": None, "heard": None},
+        {"event": "enroll_free_speech", "seconds": "a"},
+        {"event": "enroll_done", "file": "/e.json", "words": [1], "skipped": "x"},
+    ]
+    assert ctl._follow_enrollment(Replayed(records), out) == 0  # type: ignore[arg-type]
+    assert out.getvalue().splitlines() == [
+        "now talk freely for 0 seconds (anything but the command words)",
+        "  again: not accepted (heard - 0%, peak -)",
+        "enrollment saved to /e.json: takes 1",
+    ]

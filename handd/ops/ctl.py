@@ -716,18 +716,18 @@ def _follow_enrollment(watch: Connection, out: TextIO) -> int:
                 )
             else:
                 print(
-                    f"now talk freely for {record.get('free_speech_s', 0):g} seconds "
+                    f"now talk freely for {_number(record.get('free_speech_s')) or 0:g} seconds "
                     "(anything but the command words)",
                     file=out,
                 )
         elif event == "enroll_take":
             heard = f"heard {_plain(record.get('heard'))} {(_number(record.get('confidence')) or 0.0):.0%}"
-            level = _number(record.get("level_dbfs"))
-            loudness = f"peak {level:.1f} dBFS" if level is not None else "peak -"
+            peak = _number(record.get("level_dbfs"))
+            loudness = f"peak {peak:.1f} dBFS" if peak is not None else "peak -"
             if record.get("accepted"):
                 print(f"  ok ({heard}, {loudness})", file=out)
             else:
-                reason = str(record.get("reason"))
+                reason = str(record.get("reason") or "not accepted")
                 print(f"  again: {REASONS.get(reason, reason)} ({heard}, {loudness})", file=out)
         elif event == "enroll_skipped":
             print(f"  {record.get('word')}: too few good takes; it keeps the general model", file=out)
