@@ -620,3 +620,34 @@ def test_guided_enrollment_copes_with_odd_records() -> None:
         "  again: not accepted (heard - 0%, peak -)",
         "enrollment saved to /e.json: takes 1",
     ]
+
+
+def test_the_live_view_keeps_each_channels_code_and_volts_together() -> None:
+    # seen in handctl watch on the demo: 'A  thumb  0   9.00 V' (the code from a dac record, the volts from
+    # the snapshot before it) beside 'actuator codes 49151 49151 ...'
+    view = ctl.LiveView(unicode=False)
+    status = FakeHand().status()
+    status["channels"] = [
+        {"channel": "A", "finger": "thumb", "volts": 9.0, "code": 49151, "temperature_c": 60.0},
+        {"channel": "B", "finger": "index", "volts": 0.0, "code": 0, "temperature_c": 25.0},
+    ]
+    status["actuator"] = {"codes": [49151, 0, 0, 0, 0, 0, 0, 0]}
+    view.update({"event": "status", "status": status})
+    view.update({"event": "dac", "channel": "A", "code": 0})
+    view.update({"event": "dac", "channel": "B", "code": 32768})
+    lines = view.render().splitlines()
+    assert any(line.startswith("A        thumb        0   0.00 V") for line in lines), lines
+    assert any(line.startswith("B        index    32768        -") for line in lines), lines  # scale unknown
+    assert "actuator codes 0 32768 0 0 0 0 0 0" in lines
+    view.update({"event": "dac", "channel": "A", "code": 32768})
+    assert any(line.startswith("A        thumb    32768   6.00 V") for line in view.render().splitlines())
+
+
+def test_the_live_views_recent_list_leaves_out_who_asked() -> None:
+    view = ctl.LiveView(unicode=False)
+    view.update({"event": "status", "status": FakeHand().status()})
+    view.update({"event": "control_request", "peer_pid": 1, "peer_uid": 0, "op": "override", "ok": False})
+    view.update({"event": "refused", "op": "override", "reason": "override refused: stopped", "audio_t": 4.0})
+    view.update({"event": "control_watch", "peer_pid": 2, "peer_uid": 0, "watching": True})
+    recent = view.render().split("\nrecent\n", 1)[1].splitlines()
+    assert recent[0] == "       4.0 refused override: stopped" and "control request" not in "\n".join(recent)

@@ -418,6 +418,11 @@ def _event_line(record: dict[str, Any]) -> str:
     return _compact(" ".join([event.replace("_", " "), ", ".join(details)]).rstrip(), 100)
 
 
+QUIET_IN_VIEW = ("control_request", "control_watch")
+"""Records the live view's recent list leaves out: who asked, once per request; what the request did is
+there already (``control``, ``refused``, ``gesture``), and `handctl watch --json` has every record."""
+
+
 class LiveView:
     """What `handctl watch` shows on a terminal: the last status snapshot, updated by each record."""
 
@@ -427,11 +432,14 @@ class LiveView:
         self.dropped = 0
         self.unicode = unicode
         self.width = width
+        self.volts_per_code: dict[str, float] = {}
 
     def update(self, record: dict[str, Any]) -> None:
         event = record.get("event")
         if event == "status" and isinstance(record.get("status"), dict):
             self.status = dict(record["status"])
+            for channel in self._channels():
+                self._learn_scale(channel)
             return
         if event == "command":
             entry = {k: record[k] for k in ("word", "confidence", "audio_t") if k in record}
@@ -452,18 +460,40 @@ class LiveView:
             "refused",
         ):
             self.status["state"] = record["state"]
-        if event not in ("dac", "status", "watch_dropped"):
+        if event not in ("dac", "status", "watch_dropped", *QUIET_IN_VIEW):
             at = _number(record.get("audio_t"))
             self.events.append((f"{at:8.1f} " if at is not None else " " * 9) + _event_line(record))
             self.events = self.events[-6:]
 
-    def _update_channel(self, record: dict[str, Any]) -> None:
+    def _channels(self) -> list[dict[str, Any]]:
         channels = self.status.get("channels")
-        if not isinstance(channels, list):
+        return [c for c in channels if isinstance(c, dict)] if isinstance(channels, list) else []
+
+    def _learn_scale(self, channel: dict[str, Any]) -> None:
+        """Volts per DAC code of a channel (its full scale / 65535), from a row that has both."""
+        code, volts = channel.get("code"), _number(_first(channel, "volts", "out_v"))
+        if isinstance(code, int) and not isinstance(code, bool) and code > 0 and volts is not None:
+            self.volts_per_code[str(_first(channel, "name", "channel"))] = volts / code
+
+    def _update_channel(self, record: dict[str, Any]) -> None:
+        """A latched DAC code: the channel's code, its volts (from the scale seen, else ``-`` until the next
+        snapshot: a code beside another code's volts reads as a contradiction) and the actuator's codes."""
+        name, code = record.get("channel"), record.get("code")
+        if not isinstance(code, int) or isinstance(code, bool):
             return
-        for channel in channels:
-            if isinstance(channel, dict) and _first(channel, "name", "channel") == record.get("channel"):
-                channel["code"] = record.get("code")
+        actuator = self.status.get("actuator")
+        codes = actuator.get("codes") if isinstance(actuator, dict) else None
+        if isinstance(codes, list) and isinstance(name, str) and len(name) == 1:
+            index = ord(name) - ord("A")
+            if 0 <= index < len(codes):
+                codes[index] = code
+        for channel in self._channels():
+            if _first(channel, "name", "channel") == name:
+                self._learn_scale(channel)
+                channel["code"] = code
+                scale = self.volts_per_code.get(str(name))
+                volts = 0.0 if code == 0 else round(code * scale, 3) if scale is not None else None
+                channel["out_v" if "out_v" in channel and "volts" not in channel else "volts"] = volts
 
     def render(self) -> str:
         """The frame, every line cut to the terminal's width: a line the terminal wrapped would push the
