@@ -923,3 +923,11 @@ def test_a_310_digit_pose_gets_bad_args_and_the_connection_stays_usable(
     assert server.events("control_bad_request")[-1]["error"] == "bad_args"
     client.close()
     server.stop()
+
+
+@pytest.mark.parametrize("path", ["", ".", "/run/handd/.."])
+def test_a_socket_path_that_names_no_file_is_refused_in_one_line(path: str) -> None:
+    # `handd run --socket ""` was 'handd: internal error: ValueError: PosixPath('.') has an empty name'
+    with pytest.raises(ControlError) as refused:
+        claim_socket(Path(path))
+    assert refused.value.code == "socket_error" and "names no file" in str(refused.value)
