@@ -439,6 +439,7 @@ def test_a_refusal_names_the_request_once() -> None:
         (["enroll", "--free-speech", "61"], "61 is outside 0..60"),
         (["override", "-1,0,0,0,0"], "pose[0] = -1.0 is outside [0, 1]"),  # was: 'required: POSE'
         (["enroll", "--words", "one,TWO"], "'TWO' is not a lowercase word"),  # was: refused by handd, exit 1
+        (["--socket", "", "stop"], "--socket: empty path"),  # was: the default socket, silently
     ],
 )
 def test_bad_arguments_are_usage_errors_without_the_daemon(
