@@ -652,3 +652,25 @@ def test_the_live_views_recent_list_leaves_out_who_asked() -> None:
     view.update({"event": "control_watch", "peer_pid": 2, "peer_uid": 0, "watching": True})
     recent = view.render().split("\nrecent\n", 1)[1].splitlines()
     assert recent[0] == "       4.0 refused override: stopped" and "control request" not in "\n".join(recent)
+
+
+def test_the_audio_line_shows_the_whole_device_list_and_error() -> None:
+    # the capture's status with a microphone (listen/capture.py): the candidates were cut at 40 characters
+    audio = {
+        "device": "USB PnP Sound Device: Audio (hw:2,0)",
+        "wanted": "USB",
+        "candidates": [
+            "0: 'NVIDIA Jetson Orin NX APE: - (hw:1,0)'",
+            "2: 'USB PnP Sound Device: Audio (hw:2,0)'",
+        ],
+        "retries": 3,
+        "last_error": "[Errno -9985] Device unavailable",
+        "silent_s": 0.01,
+    }
+    text = ctl.format_status({"audio": audio}, unicode=False)
+    assert (
+        "candidates 0: 'NVIDIA Jetson Orin NX APE: - (hw:1,0)'; 2: 'USB PnP Sound Device: Audio (hw:2,0)',"
+        in text
+    )
+    assert "last error [Errno -9985] Device unavailable" in text and "..." not in text
+    assert "device -," in ctl.format_status({"audio": {**audio, "device": None}}, unicode=False)

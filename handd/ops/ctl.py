@@ -333,7 +333,7 @@ def _plain(value: Any, limit: int = 40) -> str:
         item is None or isinstance(item, str | int | float | bool) for item in value
     ):
         separator = "; " if any(isinstance(item, str) for item in value) else " "
-        return _compact(separator.join(_plain(item) for item in value) or "none", limit)
+        return _compact(separator.join(_plain(item, limit) for item in value) or "none", limit)
     if isinstance(value, float) and not math.isfinite(value):
         return str(value)
     return _compact(value, limit)
@@ -356,7 +356,9 @@ def _labelled(label: str, value: Any, width: int = WIDTH) -> list[str]:
         name, text = _named(label, value, 100)
         return [f"{name:<8} {text}"]
     head = f"{label.replace('_', ' '):<8} "
-    parts = [" ".join(_named(key, item)) for key, item in value.items()] or ["-"]
+    # a value may take a whole line (a device's name, the candidates, an error): cut only beyond that
+    room = max(width - len(head) - 1, 40)
+    parts = [" ".join(_named(key, item, room - len(str(key)))) for key, item in value.items()] or ["-"]
     lines: list[str] = []
     for i, part in enumerate(parts):
         piece = part + ("," if i < len(parts) - 1 else "")
