@@ -100,7 +100,16 @@ def test_override_refused_while_stopped_or_with_a_bad_pose() -> None:
     machine.stop(0.0)
     refused = machine.override("zero", 1.0)
     assert (refused.accepted, refused.pose) == (False, None)
-    assert "stopped" in refused.reason
+    assert refused.reason == "override refused: stopped (emergency stop latched: `handctl arm` resumes)"
+    assert "`handctl arm` resumes" in machine.disarm(1.5).reason
+    faulted = GestureMachine()
+    faulted.fault(0.0, "audio stall: no audio for 2.0 s")
+    assert faulted.override("zero", 0.5).reason.endswith("it clears itself when the microphone's audio returns")
+    faulted.clear_fault(0.6)
+    faulted.fault(0.7, "i2c")
+    assert faulted.override("zero", 0.8).reason == (
+        "override refused: fault (i2c): `handctl clear-fault` once its cause is fixed"
+    )
     machine.arm(2.0)
     for bad in ([1.0, 2.0, 0.0, 0.0, 0.0], [0.5] * 4, [float("nan")] * 5, "wave", "off"):
         result = machine.override(bad, 3.0)

@@ -118,3 +118,12 @@ def test_audio_stall_settings_are_range_checked(values: dict[str, Any], words: s
 
 def test_the_default_stall_is_two_seconds() -> None:
     assert AudioConfig().stall_s == 2.0 and CaptureSettings().chunk_samples == 1600
+
+
+def test_history_gives_the_last_n_words() -> None:
+    hand, audio, _, _ = _hand()
+    for t, word in enumerate(("one", "two", "three", "four"), start=1):
+        audio.t = float(t)
+        hand.command(word, 0.9, float(t))
+    assert [e["word"] for e in hand.request("history", {"n": 2})["history"]] == ["three", "four"]
+    assert len(hand.request("history", {"n": 10})["history"]) == 4

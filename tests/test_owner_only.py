@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 from daemon_helpers import HANDD, MODEL, env, records, replay, write_config
 
+from handd.errors import ControlError
 from handd.listen import wavfile
 from handd.listen.decision import DecisionSettings
 from handd.listen.enroll_session import EnrollSettings
@@ -278,3 +279,16 @@ def test_the_status_says_whether_the_bar_is_in_force() -> None:
     )
     assert blind.status()["other_voice"].startswith("on: 0.99 for every voice, none can be measured")
     assert blind.status()["other_voice_threshold"] == 0.99
+
+
+def test_owner_only_without_an_enrollment_file_says_what_comes_first() -> None:
+    seen: list[dict[str, Any]] = []
+    unconfigured = Wearer(DecisionSettings(), EnrollSettings(), NoModel(), seen.append)  # type: ignore[arg-type]
+    with pytest.raises(ControlError) as refused:
+        unconfigured.set_owner_only(True)
+    assert str(refused.value) == (
+        "owner-only needs an active enrollment with a voice profile, and no enrollment is configured "
+        "(decision.enrollment): set decision.enrollment, restart handd, then handctl enroll"
+    )  # was: '... a voice profile (no enrollment is configured (decision.enrollment)): handctl enroll'
+    unconfigured.reset()
+    assert seen[-1] == {"event": "enrollment_reset", "file": None, "removed": False}  # was: "file": "None"

@@ -27,14 +27,13 @@ from typing import Any
 from handd.errors import ControlError
 from handd.hand.actuator import Actuator
 from handd.hand.controller import Controller
-from handd.hand.gestures import GestureMachine, GestureResult
+from handd.hand.gestures import STALL_FAULT, GestureMachine, GestureResult
 from handd.logs import Record
 from handd.pubsub import Broadcast, Subscription
 
 Clock = Callable[[], float]
 
 HISTORY = 10
-STALL_FAULT = "audio stall"
 
 
 class Hand:
@@ -195,8 +194,8 @@ class Hand:
             return self.status()
         if op == "thermal":
             return {"channels": self.controller.status().get("channels", [])}
-        if op == "history":
-            return {"history": list(self.history)}
+        if op == "history":  # the last n, oldest first (`handctl history -n N`)
+            return {"history": list(self.history)[-int(args.get("n", HISTORY)) :]}
         if op == "override":
             pose: Any = args.get("pose")  # the state machine validates it (and refuses None)
             result = self.gestures.override(pose, now)

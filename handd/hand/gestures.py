@@ -39,6 +39,8 @@ from handd.vocabulary import FINGERS, RELAXED, Pose5
 
 State = Literal["disarmed", "armed", "override", "stopped", "fault"]
 STATES: tuple[State, ...] = ("disarmed", "armed", "override", "stopped", "fault")
+STALL_FAULT = "audio stall"
+"""How a fault reason begins when the microphone went silent (`Hand.tick`): it clears itself."""
 
 # DESIGN.md: the digit is the number of extended fingers; order thumb, index, middle, ring, little.
 DEFAULT_POSES: Mapping[str, Pose5] = MappingProxyType(
@@ -156,7 +158,7 @@ class GestureMachine:
     def override(self, pose_or_word: str | Sequence[float], now: float) -> GestureResult:
         """Hold a manual pose (five values in 0..1, or a word from the pose table) until release or off."""
         if self.state in ("stopped", "fault"):
-            return self._refuse(f"override refused: {self.state}")
+            return self._refuse(f"override refused: {self._latched()}")
         pose = self._manual_pose(pose_or_word)
         if isinstance(pose, str):
             return self._refuse(pose)
@@ -198,8 +200,20 @@ class GestureMachine:
         if self.state == "disarmed":
             return self._ok(None, "already disarmed")
         if self.state != "armed":
-            return self._refuse(f"disarm refused: {self.state}")
+            return self._refuse(f"disarm refused: {self._latched()}")
         return self._go("disarmed", now, None, "disarmed")
+
+    def _latched(self) -> str:
+        """Why a request waits in this state, and what ends the wait, for the person at `handctl`."""
+        if self.state == "stopped":
+            return "stopped (emergency stop latched: `handctl arm` resumes)"
+        if self.state == "fault" and self.fault_reason.startswith(STALL_FAULT):
+            return f"fault ({self.fault_reason}): it clears itself when the microphone's audio returns"
+        if self.state == "fault":
+            return f"fault ({self.fault_reason}): `handctl clear-fault` once its cause is fixed"
+        if self.state == "override":
+            return "override holds until `handctl release`"
+        return self.state
 
     def stop(self, now: float) -> GestureResult:
         """Emergency stop: relax and latch until `arm`."""

@@ -273,10 +273,16 @@ class Wearer:
                 if self.owner_only
                 else ""
             )
+            # `handctl enroll` itself is refused while no enrollment file is configured: say what comes first
+            fix = (
+                "set decision.enrollment, restart handd, then handctl enroll"
+                if self.path is None
+                else "handctl enroll"
+            )
             raise ControlError(
                 "refused",
-                f"owner-only needs an active enrollment with a voice profile ({self.voice_problem()}): "
-                f"handctl enroll{still}",
+                f"owner-only needs an active enrollment with a voice profile, and {self.voice_problem()}: "
+                f"{fix}{still}",
             )
         self.owner_only = on
         self.emit({"event": "owner_only", "on": on})
@@ -328,7 +334,9 @@ class Wearer:
             except EnrollmentError as error:
                 raise ControlError("refused", str(error)) from None
         self.active, self.problem = None, None
-        self.emit({"event": "enrollment_reset", "file": str(self.path), "removed": removed})
+        self.emit(
+            {"event": "enrollment_reset", "file": str(self.path) if self.path else None, "removed": removed}
+        )
         self._say_if_closed()
         return {"removed": removed}
 
