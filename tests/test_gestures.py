@@ -104,7 +104,9 @@ def test_override_refused_while_stopped_or_with_a_bad_pose() -> None:
     assert "`handctl arm` resumes" in machine.disarm(1.5).reason
     faulted = GestureMachine()
     faulted.fault(0.0, "audio stall: no audio for 2.0 s")
-    assert faulted.override("zero", 0.5).reason.endswith("it clears itself when the microphone's audio returns")
+    assert faulted.override("zero", 0.5).reason.endswith(
+        "it clears itself when the microphone's audio returns"
+    )
     faulted.clear_fault(0.6)
     faulted.fault(0.7, "i2c")
     assert faulted.override("zero", 0.8).reason == (
