@@ -127,3 +127,16 @@ def test_history_gives_the_last_n_words() -> None:
         hand.command(word, 0.9, float(t))
     assert [e["word"] for e in hand.request("history", {"n": 2})["history"]] == ["three", "four"]
     assert len(hand.request("history", {"n": 10})["history"]) == 4
+
+
+def test_history_keeps_as_many_words_as_the_protocol_may_ask_for() -> None:
+    from handd.hand import facade
+    from handd.ops.control import HISTORY_MAX
+
+    assert facade.HISTORY_KEPT == HISTORY_MAX  # `handctl history -n 100` is allowed: it must get 100
+    hand, audio, _, _ = _hand()
+    for t in range(1, 131):
+        audio.t = float(t)
+        hand.command("one" if t % 2 else "two", 0.9, float(t))
+    assert len(hand.request("history", {"n": HISTORY_MAX})["history"]) == HISTORY_MAX
+    assert len(hand.status()["history"]) == facade.HISTORY  # the status object stays small

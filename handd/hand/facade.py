@@ -34,6 +34,10 @@ from handd.pubsub import Broadcast, Subscription
 Clock = Callable[[], float]
 
 HISTORY = 10
+"""Words in the status object's ``history`` (the newest)."""
+HISTORY_KEPT = 100
+"""Words kept for the ``history`` request (`handctl history -n N`, N up to the protocol's
+`handd.ops.control.HISTORY_MAX`)."""
 
 
 class Hand:
@@ -65,7 +69,7 @@ class Hand:
         self.started_wall = time.monotonic()
         self.pose: tuple[float, ...] = (0.0,) * 5
         self.last_command: dict[str, Any] | None = None
-        self.history: collections.deque[dict[str, Any]] = collections.deque(maxlen=HISTORY)
+        self.history: collections.deque[dict[str, Any]] = collections.deque(maxlen=HISTORY_KEPT)
         self.counters = {"utterances": 0, "commands": 0, "rejected": 0, "gestures": 0}
         self.overruns: Callable[[], int] = lambda: 0
         self.log_counters: Callable[[], dict[str, int]] = dict
@@ -172,7 +176,7 @@ class Hand:
             "fault_reason": self.gestures.fault_reason or None,
             "pose": list(self.pose),
             "last_command": self.last_command,
-            "history": list(self.history),
+            "history": list(self.history)[-HISTORY:],
             "channels": controller.get("channels", []),
             "counters": {
                 **self.counters,
