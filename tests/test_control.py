@@ -931,3 +931,12 @@ def test_a_socket_path_that_names_no_file_is_refused_in_one_line(path: str) -> N
     with pytest.raises(ControlError) as refused:
         claim_socket(Path(path))
     assert refused.value.code == "socket_error" and "names no file" in str(refused.value)
+
+
+def test_a_directory_as_the_socket_path_is_refused_and_leaves_no_lock(tmp_path: Path) -> None:
+    folder = tmp_path / "run"
+    folder.mkdir()
+    with pytest.raises(ControlError) as refused:
+        claim_socket(Path(f"{folder}/"))
+    assert refused.value.code == "socket_error" and "is a directory" in str(refused.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # was: run.lock beside it

@@ -429,12 +429,17 @@ def socket_lock_path(path: Path) -> Path:
     (`handd.daemon.claim_socket`), which makes the check, the bind and the rename one step between daemons.
     Beside the socket, so it lives in the socket's directory (systemd's ``RuntimeDirectory``) with its
     permissions, and two daemons on one socket always meet on the same lock. A path that names no file
-    (``--socket ""`` is ``.``) is a `ControlError` here, the first step that needs the name.
+    (``--socket ""`` is ``.``) or a directory is a `ControlError` here, the first step that needs the name.
     """
     if path.name in ("", ".", ".."):
         raise ControlError(
             "socket_error",
             f"the socket path {str(path)!r} names no file: give one, e.g. /run/handd/control.sock",
+        )
+    if path.is_dir():  # refused before the lock beside it is made (it would be left there)
+        raise ControlError(
+            "socket_error",
+            f"{path} is a directory, not a socket path: give a file in it, e.g. {path}/control.sock",
         )
     return path.with_name(f"{path.name}.lock")
 
