@@ -73,6 +73,28 @@ def _count(text: str) -> int:
     return value
 
 
+def _positive(text: str) -> int:
+    """An argparse type: a whole number, 1 or more."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is below 1")
+    return value
+
+
+def _minutes(text: str) -> float:
+    """An argparse type: a time in minutes, above 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of minutes") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text} is not a time above 0 minutes")
+    return value
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
@@ -268,14 +290,21 @@ def _parser() -> argparse.ArgumentParser:
         help="whisper: a head on the pretrained Whisper tiny.en encoder (1.5 s windows)",
     )
     train.add_argument("--out", type=Path, default=Path("models/kws.tflite"))
-    train.add_argument("--epochs", type=int, default=None)
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--epochs", type=_positive, default=None, help="most epochs, 1 or more")
+    train.add_argument(
+        "--seed", type=_count, default=0, help="fixes the split, augmentation, weights (0 or more)"
+    )
     train.add_argument("--synth", choices=("on", "off"), default="on", help="add synthesized speech")
     train.add_argument("--cache", type=Path, default=Path("cache"))
     train.add_argument(
         "--report", type=Path, default=None, help="folder for the report (default beside --out)"
     )
-    train.add_argument("--max-minutes", type=float, default=30.0)
+    train.add_argument(
+        "--max-minutes",
+        type=_minutes,
+        default=30.0,
+        help="stop training after this many minutes of wall clock (default 30)",
+    )
     train.add_argument(
         "--teacher",
         type=Path,
@@ -487,9 +516,28 @@ def _enroll(args: argparse.Namespace) -> int:
 
 
 def _eval_clips(args: argparse.Namespace) -> int:
+    """`handd eval clips`: every error one stderr line, as `_classify`'s: an unusable model, folder, option
+    or --out (exit 2), a WAV that cannot be read (named and skipped; exit 1), a file that cannot be
+    written (a full disk; exit 1), and anything nothing expected as ``internal error: ...`` (exit 1)."""
+    try:
+        return _eval_clips_checked(args)
+    except OSError as error:
+        from handd.learn.train import os_error_line
+
+        print(f"handd eval clips: {os_error_line(error)}", file=sys.stderr)
+        return 1
+    except Exception as error:  # a bug: one line, as `_classify` says one
+        from handd.errors import internal_error
+
+        print(f"handd eval clips: {' '.join(internal_error(error).split())}", file=sys.stderr)
+        return 1
+
+
+def _eval_clips_checked(args: argparse.Namespace) -> int:
     from handd.config import load_config
     from handd.errors import HanddError
     from handd.learn import evaluate
+    from handd.learn.train import writable_folder
 
     extra = list(args.threshold)
     if args.config is not None:
@@ -501,6 +549,11 @@ def _eval_clips(args: argparse.Namespace) -> int:
     bad = [t for t in extra if not 0.0 <= t <= 1.0]
     if bad:
         print(f"handd eval clips: --threshold {bad[0]:g} is outside 0-1", file=sys.stderr)
+        return 2
+    try:
+        writable_folder(args.out, "--out")  # before the scoring, not after it
+    except HanddError as error:
+        print(f"handd eval clips: {error}", file=sys.stderr)
         return 2
     return evaluate.main_clips(args.folder, args.model, args.split, args.out, args.noisy, extra)
 
@@ -542,12 +595,22 @@ def _eval_enroll(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
+    """`handd train`: bad data, options or output folders end in one stderr line (exit 2), a file that
+    cannot be read or written in one (exit 1, `train.main`), and anything nothing expected as ``internal
+    error: ...`` (exit 1), never a traceback; a failed run leaves the old model and sidecar as they were
+    (`train.staged`)."""
     try:
         from handd.learn import train
     except ImportError as error:
         print(f"handd train: needs the train extra (pip install 'handd[train]'): {error}", file=sys.stderr)
         return 2
-    return train.main(args)
+    try:
+        return train.main(args)
+    except Exception as error:  # a bug: one line, as `_classify` says one
+        from handd.errors import internal_error
+
+        print(f"handd train: {' '.join(internal_error(error).split())}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

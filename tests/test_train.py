@@ -79,7 +79,9 @@ def test_shipped_design_is_under_100k_parameters() -> None:
     assert total <= 100_000
 
 
-def test_train_export_load_and_agree(toy_folder: Path, tmp_path: Path) -> None:
+def test_train_export_load_and_agree(
+    toy_folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "models" / "toy.tflite"
     settings = train.quick_settings(
         arch="kws",
@@ -113,6 +115,15 @@ def test_train_export_load_and_agree(toy_folder: Path, tmp_path: Path) -> None:
             assert set(sidecar["metrics"][variant][name]["at_threshold"]) == {"0.5", "0.7"}
     report = out.parent / "toy-report"
     assert (report / "summary.md").is_file() and (report / "curves.png").is_file()
+    # The data by a relative path (the toy folder is outside the working folder: its name), never this
+    # machine's absolute one; nothing left of the staging folder; the console without Keras' export dump.
+    assert sidecar["training_data"]["folder"] == toy_folder.name
+    assert sorted(p.name for p in out.parent.iterdir()) == ["toy-report", "toy.json", "toy.tflite"]
+    console = capsys.readouterr().out
+    assert "Saved artifact" not in console and "TensorSpec" not in console
+    epochs = [line for line in console.splitlines() if line.startswith("epoch ")]
+    assert len(epochs) == 8 and all(" s left" in line or " min left" in line for line in epochs[:-1])
+    assert console.strip().endswith(f"handd train: {out} in {sidecar['training']['minutes']} min")
 
     classifier = Classifier.load(out)
     x = np.concatenate([result.val.x, result.test.x])
@@ -234,4 +245,37 @@ def test_distilled_training_caches_the_teacher_and_records_it(
         recorded["teacher"] == info
         and recorded["temperature"] == 2.0 == result.sidecar["training"]["temperature"]
     )
+    assert not Path(recorded["teacher"]["file"]).is_absolute(), "named by a relative path"
+    Classifier.load(out)
+
+
+def test_a_run_that_fails_leaves_the_old_model_and_sidecar(
+    toy_folder: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A full disk at the last step (the report): one stderr line, exit 1, and the model that was there
+    before still there with its own sidecar (nothing new without its sidecar, nothing half-written)."""
+    import errno
+    import shutil
+
+    from handd import cli
+
+    shipped = Path(__file__).resolve().parents[1] / "models" / "kws.tflite"
+    out = tmp_path / "models" / "kws.tflite"
+    out.parent.mkdir()
+    shutil.copy(shipped, out)
+    shutil.copy(shipped.with_suffix(".json"), out.with_suffix(".json"))
+    before = {p.name: p.read_bytes() for p in out.parent.iterdir()}
+
+    def full(self: evaluate.Report, folder: Path) -> str:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(evaluate.Report, "write", full)
+    args = ["train", str(toy_folder), "--out", str(out), "--synth", "off", "--epochs", "1"]
+    assert cli.main([*args, "--cache", str(tmp_path / "cache")]) == 1
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("handd train: ")]
+    assert err == [
+        f"handd train: No space left on device (while writing {out}, its sidecar and the report "
+        f"{out.parent / 'kws-report'})"
+    ]
+    assert {p.name: p.read_bytes() for p in out.parent.iterdir()} == before
     Classifier.load(out)

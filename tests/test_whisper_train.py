@@ -19,6 +19,7 @@ import pytest
 pytest.importorskip("tensorflow")
 pytest.importorskip("pyroomacoustics")
 
+from handd.errors import TrainingError
 from handd.learn import data, encoder, train_whisper
 from handd.learn.augment import RoomAugmentSettings
 from handd.listen import features, wavfile
@@ -535,6 +536,25 @@ def test_the_epoch_and_bias_are_chosen_on_the_validation_windows_asked_for(
     assert len(chosen.y) == windows * val_clips
     placed_cached = any("placed-" in p.name for p in (tmp_path / "cache" / "whisper").iterdir())
     assert placed_cached == (calibrate_on == "clean+noisy+placed")
+
+
+def test_a_bad_folder_is_refused_before_the_encoder_is_converted(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    weights = tmp_path / "model.bin"
+    encoder.write_ct2(weights, encoder.random_weights(width=16, heads=2, layers=1))
+
+    def never(*args: Any, **kwargs: Any) -> bytes:
+        raise AssertionError("the folder is checked first")
+
+    monkeypatch.setattr(encoder, "convert", never)
+    (tmp_path / "empty").mkdir()
+    settings = train_whisper.WhisperTrainSettings(synth=False, processes=1, finetune_epochs=0)
+    with pytest.raises(TrainingError, match=r"no labelled \.wav files"):
+        train_whisper.run(
+            tmp_path / "empty", tmp_path / "w.tflite", settings, tmp_path / "c", weights_path=weights
+        )
+    assert not (tmp_path / "c").exists()
 
 
 def test_an_unknown_calibration_set_is_refused_before_any_feature(toy: Path, tmp_path: Path) -> None:

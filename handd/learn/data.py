@@ -44,6 +44,18 @@ SPEECH_COMMANDS_WORDS: tuple[str, ...] = (
 )  # fmt: skip
 
 
+def portable_path(path: str | Path) -> str:
+    """How a sidecar or a report names a data folder or a file: as given when relative, relative to the
+    working folder when under it, else by its name alone (never by this machine's absolute path)."""
+    given = Path(path)
+    if not given.is_absolute():
+        return given.as_posix()
+    try:
+        return given.relative_to(Path.cwd()).as_posix()
+    except ValueError:
+        return given.name
+
+
 def label_of(word: str) -> str:
     """handd's label for a spoken word (or a folder name)."""
     word = word.lower()

@@ -25,12 +25,15 @@ TensorFlow is imported here only, and only after the feature workers have forked
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
+import io
 import json
 import os
+import shutil
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -40,7 +43,7 @@ import numpy as np
 import numpy.typing as npt
 
 from handd import __version__
-from handd.errors import AudioError, TrainingError
+from handd.errors import AudioError, ModelError, TrainingError, noting_step
 from handd.learn import data, evaluate, synth
 from handd.learn.augment import NOISY_SNR_DB, Augmenter, AugmentSettings, noisy_window
 from handd.learn.data import Clip
@@ -120,6 +123,10 @@ def main(args: argparse.Namespace) -> int:
             return 2
 
         return train_whisper.main(args)
+    given = [option for option, name in WHISPER_ONLY if getattr(args, name, None) is not None]
+    if given:
+        print(f"handd train: {given[0]} is for --arch whisper, not {args.arch}", file=sys.stderr)
+        return 2
     settings = TrainSettings(
         arch=args.arch,
         seed=args.seed,
@@ -133,7 +140,126 @@ def main(args: argparse.Namespace) -> int:
     except TrainingError as error:
         print(f"handd train: {error}", file=sys.stderr)
         return 2
+    except OSError as error:
+        print(f"handd train: {os_error_line(error)}", file=sys.stderr)
+        return 1
     return 0
+
+
+WHISPER_ONLY: tuple[tuple[str, str], ...] = (
+    ("--quantization", "quantization"),
+    ("--placed-copies", "placed_copies"),
+    ("--placed-half-words", "placed_half_words"),
+    ("--pooling", "pooling"),
+    ("--finetune-epochs", "finetune_epochs"),
+)
+"""`handd train` options (and their argparse names) that only ``--arch whisper`` reads: refused for the
+others rather than ignored."""
+
+
+def os_error_line(error: OSError) -> str:
+    """One line for a file the run could not read or write (a full disk, a read-only or missing folder)."""
+    what = error.strerror or str(error) or type(error).__name__
+    where = [f"{error.filename}:"] if error.filename is not None else []
+    return " ".join([*where, what, *getattr(error, "__notes__", ())])
+
+
+def writable_folder(folder: Path, what: str) -> None:
+    """Refuse, before any long work, a ``folder`` that cannot take the result (a file in the way, a
+    read-only or missing parent): it is created if need be and a file written there; what this check
+    created is removed again, so a run refused later leaves no empty folders behind."""
+    created = [parent for parent in (folder, *folder.parents) if not parent.exists()]
+    blocker = next((p for p in (folder, *folder.parents) if p.exists() and not p.is_dir()), None)
+    if blocker is not None:
+        raise TrainingError(f"{what} {folder}: {blocker} is a file, not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".handd-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as error:
+        raise TrainingError(f"{what} {folder}: cannot write there ({error.strerror or error})") from error
+    finally:
+        for made in created:  # the deepest first
+            with contextlib.suppress(OSError):
+                made.rmdir()
+
+
+@contextlib.contextmanager
+def staged(out: Path) -> Iterator[Path]:
+    """Where a run builds ``out`` and its sidecar (a hidden folder beside ``out``): they replace the old
+    pair only when the block ends without an error, so a failed or interrupted run leaves no new model
+    without its sidecar (or beside the old one's sidecar) and the old pair as it was."""
+    folder = out.parent / f".{out.name}.partial"
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    model = folder / out.name
+    try:
+        yield model
+        model.replace(out)
+        sidecar_path(model).replace(sidecar_path(out))
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def require_labels(data_dir: Path, dataset: data.Dataset, training: Sequence[Clip] | None) -> None:
+    """Refuse a folder whose words are not handd's (no command word at all: folders named in another
+    language, or by number), and a ``training`` set (with its synthetic speech; None: not yet known) that
+    lacks a label."""
+    words = sorted({clip.word for clip in dataset.clips})
+    if not any(clip.label != "unknown" for clip in dataset.clips):
+        shown = ", ".join(words[:8]) + (", ..." if len(words) > 8 else "")
+        raise TrainingError(
+            f"{data_dir}: no clip of a command word ({', '.join(data.COMMANDS)}): the words found "
+            f"({shown}) are all 'unknown' (a label folder is named after its word)"
+        )
+    if training is None:
+        return
+    missing = [label for label in LABELS if label not in {clip.label for clip in training}]
+    if missing:
+        raise TrainingError(
+            f"{data_dir}: the training speakers say no {', '.join(missing)} (add clips of "
+            f"{'it' if len(missing) == 1 else 'them'}, or --synth on)"
+        )
+
+
+def progress(total: int, what: str, unit: str = "clip", summary: bool = True) -> Callable[[int | None], None]:
+    """A tqdm bar on stderr with its ETA when stderr is a terminal; quiet otherwise. Returns
+    ``update(done)``; ``update(None)`` ends it, with a line saying how long it took (unless not
+    ``summary``: the caller prints its own)."""
+    started = time.monotonic()
+    bar = None
+    if sys.stderr.isatty():
+        try:
+            from tqdm import tqdm
+
+            bar = tqdm(total=total, desc=what, unit=unit, leave=False, file=sys.stderr)
+        except ImportError:
+            bar = None
+    last = [0]
+
+    def update(done: int | None) -> None:
+        if done is None:
+            if bar is not None:
+                bar.close()
+            if summary:
+                print(f"  {total} {what} in {time.monotonic() - started:.0f} s", flush=True)
+            return
+        if bar is not None:
+            bar.update(done - last[0])
+        last[0] = done
+
+    return update
+
+
+def remaining(seconds_per_epoch: float, epochs_left: int, minutes_left: float) -> str:
+    """The epoch line's ETA: the epochs still to run at the mean epoch time so far, or the time box if that
+    ends sooner (early stopping may end it sooner still)."""
+    seconds = min(seconds_per_epoch * epochs_left, max(0.0, 60 * minutes_left))
+    if epochs_left <= 0 or seconds <= 0:
+        return ""
+    shown = f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.0f} min"
+    return f", about {shown} left"
 
 
 def run(
@@ -151,6 +277,16 @@ def run(
     started = time.monotonic()
     params = FEATURE_OF_ARCH[settings.arch]
     dataset = data.load_folder(data_dir, settings.seed)
+    require_labels(data_dir, dataset, None)
+    report_folder = report_dir or out.parent / f"{out.stem}-report"
+    writable_folder(out.parent, "--out")
+    writable_folder(report_folder, "--report")
+    writable_folder(cache, "--cache")
+    if settings.teacher:
+        try:
+            Classifier.load(Path(settings.teacher))
+        except ModelError as error:
+            raise TrainingError(f"teacher: {error}") from error
     train_clips = dataset.select("train")
     val_clips, test_clips = dataset.select("val"), dataset.select("test")
     if not val_clips:
@@ -160,20 +296,27 @@ def run(
         synth_cfg = synth_settings or synth.SynthSettings(seed=settings.seed)
         print(f"synthesizing speech into {cache / 'synth'} (cached)", flush=True)
         synthetic = synth.synthesize(cache / "synth", synth_cfg)
-    noise = [wavfile.read(path) for path in dataset.noise]
+    require_labels(data_dir, dataset, train_clips + synthetic)
+    try:
+        noise = [wavfile.read(path) for path in dataset.noise]
+    except AudioError as error:
+        raise TrainingError(f"background noise: {error}") from error
     augment_cfg = augment_settings or AugmentSettings()
     print(
         f"features: {len(train_clips)} real + {len(synthetic)} synthetic training clips x {settings.copies}, "
         f"{len(val_clips)} val, {len(test_clips)} test ({params.kind})",
         flush=True,
     )
-    train_set = feature_set(train_clips + synthetic, params, cache, settings, augment_cfg, noise, "augmented")
-    val_set = feature_set(val_clips, params, cache, settings, augment_cfg, noise, "clean")
-    test_set = feature_set(test_clips, params, cache, settings, augment_cfg, noise, "clean")
-    noisy: dict[str, FeatureSet] = {}
-    if noise:
-        noisy["val"] = feature_set(val_clips, params, cache, settings, augment_cfg, noise, "noisy")
-        noisy["test"] = feature_set(test_clips, params, cache, settings, augment_cfg, noise, "noisy")
+    with noting_step(f"computing the features, cached under {cache}"):
+        train_set = feature_set(
+            train_clips + synthetic, params, cache, settings, augment_cfg, noise, "augmented"
+        )
+        val_set = feature_set(val_clips, params, cache, settings, augment_cfg, noise, "clean")
+        test_set = feature_set(test_clips, params, cache, settings, augment_cfg, noise, "clean")
+        noisy: dict[str, FeatureSet] = {}
+        if noise:
+            noisy["val"] = feature_set(val_clips, params, cache, settings, augment_cfg, noise, "noisy")
+            noisy["test"] = feature_set(test_clips, params, cache, settings, augment_cfg, noise, "noisy")
     print(f"features ready in {time.monotonic() - started:.0f} s", flush=True)
     teacher: dict[str, Any] | None = None
     fit_started = started
@@ -193,70 +336,73 @@ def run(
     # validation stream: docs/MODEL.md.) The noisy windows are reported: what the daemon hears in a room.
     model, history = fit(train_set, val_set, params, settings, fit_started)
     unknown_bias = calibrate_unknown(model, val_set, settings.unknown_accepted_target)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    keras_path = cache / "keras" / f"{out.stem}-{settings.arch}-seed{settings.seed}.keras"
-    keras_path.parent.mkdir(parents=True, exist_ok=True)
-    model.save(keras_path)
-    rng = np.random.default_rng(settings.seed)
-    pick = rng.choice(len(train_set.x), size=min(settings.representative, len(train_set.x)), replace=False)
-    export_int8(model, train_set.x[pick], out)
-    parameters, trainable = count_parameters(model)
-    sidecar: dict[str, Any] = {
-        "format": SIDECAR_FORMAT,
-        "handd_version": __version__,
-        "architecture": settings.arch,
-        "labels": list(LABELS),
-        "feature": params.to_dict(),
-        "parameters": parameters,
-        "trainable_parameters": trainable,
-        "seed": settings.seed,
-        "created": datetime.now(UTC).isoformat(timespec="seconds"),
-        "training": {
-            **asdict(settings),
-            "teacher": teacher,
-            "unknown_bias": unknown_bias,
-            "epochs_run": len(history["loss"]),
-            "minutes": round((time.monotonic() - started) / 60, 1),
-        },
-        "training_data": {
-            "folder": str(data_dir),
-            "sources": sorted({clip.source for clip in dataset.clips}),
-            "split": {name: data.summary(dataset.select(name)) for name in data.SPLITS},
-            "synthetic": data.summary(synthetic) if synthetic else {"clips": 0},
-            "augmented_copies_per_training_clip": settings.copies,
-            "validation_and_test": "real speech only, speakers disjoint from training",
-            "noisy_validation_and_test": (
-                "each val/test clip once more over the background noise at "
-                f"{NOISY_SNR_DB[0]:g}-{NOISY_SNR_DB[1]:g} dB SNR"
-                if noise
-                else "none (the folder has no background noise)"
-            ),
-        },
-    }
-    sidecar.update(_quantization_entries(out))
-    write_sidecar(out, sidecar)
-    classifier = Classifier.load(out)
-    metrics: dict[str, Any] = {"float": {}, "int8": {}, "speaker_balanced": {"float": {}, "int8": {}}}
-    report = evaluate.Report(title=f"{settings.arch} ({out.name})")
-    splits = [("val", val_set), ("test", test_set)] + [(f"{k} noisy", v) for k, v in noisy.items()]
-    for name, split_set in splits:
-        if not len(split_set.y):
-            continue
-        float_probs = model.predict(split_set.x[..., None], batch_size=256, verbose=0)
-        int8_probs = evaluate.int8_scores(classifier, split_set.x)
-        for variant, probs in (("float", float_probs), ("int8", int8_probs)):
-            result = report.add(name, variant, split_set.y, probs, split_set.sources, split_set.speakers)
-            metrics[variant][name] = result.metrics
-            metrics["speaker_balanced"][variant][name] = {
-                rule: people.to_dict() for rule, people in result.people.items()
-            }
-    sidecar["metrics"] = metrics
-    sidecar["training"]["minutes"] = round((time.monotonic() - started) / 60, 1)
-    write_sidecar(out, sidecar)
-    folder = report_dir or out.parent / f"{out.stem}-report"
-    report.history = history
-    text = report.write(folder)
-    print(text, flush=True)
+    # Built in a hidden folder beside --out, moved into place only once the report is written too.
+    with noting_step(f"writing {out}, its sidecar and the report {report_folder}"), staged(out) as built:
+        keras_path = cache / "keras" / f"{out.stem}-{settings.arch}-seed{settings.seed}.keras"
+        keras_path.parent.mkdir(parents=True, exist_ok=True)
+        model.save(keras_path)
+        rng = np.random.default_rng(settings.seed)
+        pick = rng.choice(
+            len(train_set.x), size=min(settings.representative, len(train_set.x)), replace=False
+        )
+        export_int8(model, train_set.x[pick], built)
+        parameters, trainable = count_parameters(model)
+        sidecar: dict[str, Any] = {
+            "format": SIDECAR_FORMAT,
+            "handd_version": __version__,
+            "architecture": settings.arch,
+            "labels": list(LABELS),
+            "feature": params.to_dict(),
+            "parameters": parameters,
+            "trainable_parameters": trainable,
+            "seed": settings.seed,
+            "created": datetime.now(UTC).isoformat(timespec="seconds"),
+            "training": {
+                **asdict(settings),
+                "teacher": teacher,
+                "unknown_bias": unknown_bias,
+                "epochs_run": len(history["loss"]),
+                "minutes": round((time.monotonic() - started) / 60, 1),
+            },
+            "training_data": {
+                "folder": data.portable_path(data_dir),
+                "sources": sorted({clip.source for clip in dataset.clips}),
+                "split": {name: data.summary(dataset.select(name)) for name in data.SPLITS},
+                "synthetic": data.summary(synthetic) if synthetic else {"clips": 0},
+                "augmented_copies_per_training_clip": settings.copies,
+                "validation_and_test": "real speech only, speakers disjoint from training",
+                "noisy_validation_and_test": (
+                    "each val/test clip once more over the background noise at "
+                    f"{NOISY_SNR_DB[0]:g}-{NOISY_SNR_DB[1]:g} dB SNR"
+                    if noise
+                    else "none (the folder has no background noise)"
+                ),
+            },
+        }
+        sidecar.update(_quantization_entries(built))
+        write_sidecar(built, sidecar)
+        classifier = Classifier.load(built)
+        metrics: dict[str, Any] = {"float": {}, "int8": {}, "speaker_balanced": {"float": {}, "int8": {}}}
+        report = evaluate.Report(title=f"{settings.arch} ({built.name})")
+        splits = [("val", val_set), ("test", test_set)] + [(f"{k} noisy", v) for k, v in noisy.items()]
+        for name, split_set in splits:
+            if not len(split_set.y):
+                continue
+            float_probs = model.predict(split_set.x[..., None], batch_size=256, verbose=0)
+            int8_probs = evaluate.int8_scores(classifier, split_set.x)
+            for variant, probs in (("float", float_probs), ("int8", int8_probs)):
+                result = report.add(name, variant, split_set.y, probs, split_set.sources, split_set.speakers)
+                metrics[variant][name] = result.metrics
+                metrics["speaker_balanced"][variant][name] = {
+                    rule: people.to_dict() for rule, people in result.people.items()
+                }
+        sidecar["metrics"] = metrics
+        sidecar["training"]["minutes"] = round((time.monotonic() - started) / 60, 1)
+        write_sidecar(built, sidecar)
+        report.history = history
+        text = report.write(report_folder)
+        print(text, flush=True)
+    print(f"handd train: {out} in {sidecar['training']['minutes']} min", flush=True)
     return RunResult(sidecar, model, val_set, test_set)
 
 
@@ -293,6 +439,7 @@ def feature_set(
     _WORKER = (params, Augmenter(augment_cfg, noise), settings.seed)
     rows, cols = params.shape
     x = np.zeros((len(clips) * copies, rows, cols), np.float16)
+    update = progress(len(jobs), f"{mode} {params.kind} features")
     if settings.processes > 1 and len(jobs) > 50:
         import multiprocessing
 
@@ -300,9 +447,12 @@ def feature_set(
             results = pool.imap(_features_of, jobs, chunksize=32)
             for i, block in enumerate(results):
                 x[i * copies : (i + 1) * copies] = block
+                update(i + 1)
     else:
         for i, job in enumerate(jobs):
             x[i * copies : (i + 1) * copies] = _features_of(job)
+            update(i + 1)
+    update(None)
     y = np.repeat(np.array([LABELS.index(clip.label) for clip in clips], np.int64), copies)
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path.with_suffix(".part.npz"), x=x, y=y)
@@ -391,7 +541,7 @@ def teacher_scores(
     except ModelError as error:
         raise TrainingError(f"teacher: {error}") from error
     info: dict[str, Any] = {
-        "file": str(teacher_path),
+        "file": data.portable_path(teacher_path),
         "sha256": teacher.sha256,
         "architecture": teacher.sidecar.get("architecture"),
         "feature": teacher.params.kind,
@@ -648,11 +798,26 @@ def fit(
     best_score, best_weights, best_epoch = -1.0, model.get_weights(), 0
     best_raw, improved_epoch = -1.0, 0
     val_x = val_set.x[..., None]
+    steps_per_epoch = int(np.ceil(len(train_set.y) / settings.batch_size))
+
+    class Batches(keras.callbacks.Callback):  # type: ignore[misc, name-defined, unused-ignore]
+        """The epoch's batches on the `progress` bar (a terminal only)."""
+
+        def __init__(self, update: Callable[[int | None], None]) -> None:
+            super().__init__()
+            self.update, self.done = update, 0
+
+        def on_train_batch_end(self, batch: int, logs: Any = None) -> None:
+            self.done += 1
+            self.update(self.done)
+
+    epoch_seconds: list[float] = []
     for epoch in range(1, settings.epochs + 1):
         t0 = time.monotonic()
         x = train_set.x
         if settings.spec_augment:
             x = spec_augment_batch(x, rng, max_freq=max(1, rows // 8), max_time=max(1, cols // 8))
+        bar = progress(steps_per_epoch, f"epoch {epoch}/{settings.epochs}", "batch", summary=False)
         result = model.fit(
             x[..., None],
             targets,
@@ -661,7 +826,9 @@ def fit(
             epochs=1,
             shuffle=True,
             verbose=0,
+            callbacks=[Batches(bar)],
         )
+        bar(None)
         probs = model.predict(val_x, batch_size=256, verbose=0)
         val_loss = float(np.mean(-np.log(np.maximum(probs[np.arange(len(val_set.y)), val_set.y], 1e-7))))
         val_metrics = evaluate.metrics(val_set.y, probs)
@@ -681,13 +848,19 @@ def fit(
         if val_metrics["balanced_accuracy"] > best_raw:
             # The calibrated score is noisy while the model is weak: still learning counts as progress.
             best_raw, improved_epoch = float(val_metrics["balanced_accuracy"]), epoch
+        epoch_seconds.append(time.monotonic() - t0)
+        left = remaining(
+            float(np.mean(epoch_seconds)),
+            settings.epochs - epoch,
+            settings.max_minutes - (time.monotonic() - started) / 60,
+        )
         print(
             f"epoch {epoch:3d}/{settings.epochs}  loss {history['loss'][-1]:.4f}"
             f"  acc {history['accuracy'][-1]:.4f}  val_loss {val_loss:.4f}"
             f"  val_acc {val_metrics['accuracy']:.4f}  val_bal_acc {val_metrics['balanced_accuracy']:.4f}"
             f"  val_unknown_accepted {val_metrics['unknown_accepted']:.4f}"
             f"  calibrated_bal_acc {score:.4f} (bias {bias:.2f})"
-            f"  {time.monotonic() - t0:.0f} s{marker}",
+            f"  {epoch_seconds[-1]:.0f} s{left}{marker}",
             flush=True,
         )
         if epoch - improved_epoch >= settings.patience:
@@ -720,7 +893,9 @@ def export_int8(model: Any, representative: npt.NDArray[np.float32], out: Path) 
     converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
     converter.inference_input_type = tf.int8
     converter.inference_output_type = tf.int8
-    blob = converter.convert()
+    # Keras prints the temporary SavedModel's path and every captured resource handle (60 lines): noise.
+    with contextlib.redirect_stdout(io.StringIO()):
+        blob = converter.convert()
     partial = out.with_suffix(".part")
     partial.write_bytes(blob)
     partial.replace(out)

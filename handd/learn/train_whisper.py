@@ -37,11 +37,11 @@ import numpy as np
 import numpy.typing as npt
 
 from handd import __version__
-from handd.errors import AudioError, TrainingError
+from handd.errors import AudioError, TrainingError, noting_step
 from handd.learn import data, encoder, evaluate, synth
 from handd.learn.augment import NOISY_SNR_DB, RoomAugmenter, RoomAugmentSettings, noisy_window
 from handd.learn.data import Clip
-from handd.learn.train import write_sidecar
+from handd.learn.train import os_error_line, progress, require_labels, staged, writable_folder, write_sidecar
 from handd.listen import features, wavfile
 from handd.listen.classifier import LABELS, SIDECAR_FORMAT, Classifier, sha256_of
 from handd.settings import setting
@@ -183,6 +183,9 @@ def main(args: Any) -> int:
     except TrainingError as error:
         print(f"handd train: {error}", file=sys.stderr)
         return 2
+    except OSError as error:
+        print(f"handd train: {os_error_line(error)}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -209,10 +212,21 @@ def run(
         raise TrainingError(
             f"fine-tuning trains mean+max heads only, not {settings.pooling}: pass --finetune-epochs 0"
         )
+    # The folder and the output first: a bad one is refused before the encoder is converted.
+    dataset = data.load_folder(data_dir, settings.seed)
+    require_labels(data_dir, dataset, None if settings.synth else dataset.select("train"))
+    report_folder = report_dir or out.parent / f"{out.stem}-report"
+    writable_folder(out.parent, "--out")
+    writable_folder(report_folder, "--report")
+    writable_folder(cache, "--cache")
     if weights_path is None:
         weights_path, provenance = encoder.weights_source()
     else:
-        provenance = {"file": str(weights_path), "sha256": sha256_of(weights_path), "licence": "test"}
+        provenance = {
+            "file": data.portable_path(weights_path),
+            "sha256": sha256_of(weights_path),
+            "licence": "test",
+        }
     weights = encoder.EncoderWeights.from_ct2(encoder.read_ct2(weights_path))
     if settings.finetune_epochs and settings.finetune_blocks > weights.layers:
         raise TrainingError(
@@ -226,12 +240,14 @@ def run(
         encoder_path.with_suffix(".part").write_bytes(encoder.convert(weights, frames, "float32"))
         encoder_path.with_suffix(".part").replace(encoder_path)
 
-    dataset = data.load_folder(data_dir, settings.seed)
     train_clips = dataset.select("train")
     val_clips, test_clips = dataset.select("val"), dataset.select("test")
     if not val_clips:
         raise TrainingError(f"{data_dir}: no validation speakers (need a source with 3 or more speakers)")
-    noise = [wavfile.read(path) for path in dataset.noise]
+    try:
+        noise = [wavfile.read(path) for path in dataset.noise]
+    except AudioError as error:
+        raise TrainingError(f"background noise: {error}") from error
     rng = np.random.default_rng([settings.seed, 11])
     unknown_train = [c for c in train_clips if c.label == "unknown"]
     talkers = [
@@ -281,6 +297,8 @@ def run(
                 shares=synth_cfg.shares,
             )
             synthetic += synth.synthesize(cache / "synth", near, words=NEAR_WORDS)
+    if settings.synth:
+        require_labels(data_dir, dataset, train_clips + synthetic)
     if synthetic:
         print(f"encoder features: {len(synthetic)} synthetic training clips x {settings.copies}", flush=True)
         encode("synthetic", synthetic, "augmented", settings.copies)
@@ -348,42 +366,41 @@ def run(
         weights, unknown_bias = tuned.weights, tuned.unknown_bias
         head = build_head(train_set.x.shape[1], train_set.x.shape[2], settings.hidden, len(tuned.heads))
         set_head_weights(head, tuned.heads, unknown_bias)
-    out.parent.mkdir(parents=True, exist_ok=True)
     blob = encoder.convert(weights, frames, settings.quantization, head=head)  # type: ignore[arg-type]
-    partial = out.with_suffix(".part")
-    partial.write_bytes(blob)
-    partial.replace(out)
-    sidecar = _sidecar(
-        out, settings, augment_cfg, provenance, dataset, synthetic, train_set, unknown_bias, tuned
-    )
-    sidecar["training"]["epochs_run"] = len(history["loss"])
-    write_sidecar(out, sidecar)
-    Classifier.load(out)  # refuses a model its sidecar disagrees with, before the scoring
-
-    report = evaluate.Report(title=f"whisper ({out.name})")
-    metrics: dict[str, Any] = {}
-    for name in ("val", "test", "val noisy", "test noisy"):
-        if name not in sets or not len(sets[name].y):
-            continue
-        chosen = sets[name]
-        assert chosen.mels is not None
-        probs = _scores_of(out, chosen.mels, settings.processes)
-        result = report.add(
-            name, f"tflite {settings.quantization}", chosen.y, probs, chosen.sources, chosen.speakers
+    # Built in a hidden folder beside --out (`train.staged`), moved into place once the report is written.
+    writing = f"writing {out}, its sidecar and the report {report_folder}"
+    with noting_step(writing), staged(out) as built:
+        built.write_bytes(blob)
+        sidecar = _sidecar(
+            built, settings, augment_cfg, provenance, dataset, synthetic, train_set, unknown_bias, tuned
         )
-        metrics[name] = {
-            "clips": result.metrics,
-            "speaker_balanced": {rule: people.to_dict() for rule, people in result.people.items()},
-        }
-    sidecar["metrics"] = metrics
-    sidecar["training"]["minutes"] = round((time.monotonic() - started) / 60, 1)
-    write_sidecar(out, sidecar)
-    folder = report_dir or out.parent / f"{out.stem}-report"
-    report.history = history
-    if tuned is not None:
-        report.notes = finetune_notes(sidecar["finetune"], settings)
-    text = report.write(folder)
-    print(text, flush=True)
+        sidecar["training"]["epochs_run"] = len(history["loss"])
+        write_sidecar(built, sidecar)
+        Classifier.load(built)  # refuses a model its sidecar disagrees with, before the scoring
+
+        report = evaluate.Report(title=f"whisper ({out.name})")
+        metrics: dict[str, Any] = {}
+        for name in ("val", "test", "val noisy", "test noisy"):
+            if name not in sets or not len(sets[name].y):
+                continue
+            chosen = sets[name]
+            assert chosen.mels is not None
+            probs = _scores_of(built, chosen.mels, settings.processes)
+            result = report.add(
+                name, f"tflite {settings.quantization}", chosen.y, probs, chosen.sources, chosen.speakers
+            )
+            metrics[name] = {
+                "clips": result.metrics,
+                "speaker_balanced": {rule: people.to_dict() for rule, people in result.people.items()},
+            }
+        sidecar["metrics"] = metrics
+        sidecar["training"]["minutes"] = round((time.monotonic() - started) / 60, 1)
+        write_sidecar(built, sidecar)
+        report.history = history
+        if tuned is not None:
+            report.notes = finetune_notes(sidecar["finetune"], settings)
+        text = report.write(report_folder)
+        print(text, flush=True)
     print(f"handd train: {out} in {sidecar['training']['minutes']} min", flush=True)
     return sidecar
 
@@ -524,31 +541,8 @@ def encoded_set(
     return EncodedSet(x, y, sources, speakers, mels if keep_mels else None)
 
 
-def _progress(total: int, what: str, unit: str = "clip") -> Any:
-    """A tqdm bar on a TTY, with its ETA; quiet otherwise (a line at the end). Returns ``update(done)``,
-    ``update(None)`` at the end."""
-    started = time.monotonic()
-    bar = None
-    if sys.stderr.isatty():
-        try:
-            from tqdm import tqdm
-
-            bar = tqdm(total=total, desc=what, unit=unit, leave=False)
-        except ImportError:
-            bar = None
-    last = [0]
-
-    def update(done: int | None) -> None:
-        if done is None:
-            if bar is not None:
-                bar.close()
-            print(f"  {total} {what} in {time.monotonic() - started:.0f} s", flush=True)
-            return
-        if bar is not None:
-            bar.update(done - last[0])
-        last[0] = done
-
-    return update
+_progress = progress
+"""`train.progress` (`handd.learn.finetune` shows its batches with it)."""
 
 
 def _encode_job(job: tuple[int, Path, Mode, int]) -> tuple[npt.NDArray[np.float16], npt.NDArray[np.float32]]:
@@ -1199,7 +1193,7 @@ def _sidecar(
             ),
         },
         "training_data": {
-            "folder": Path(dataset.root).name,
+            "folder": data.portable_path(dataset.root),
             "sources": sorted({clip.source for clip in dataset.clips}),
             "split": {name: data.summary(dataset.select(name)) for name in data.SPLITS},
             "synthetic": data.summary(synthetic) if synthetic else {"clips": 0},
