@@ -195,6 +195,7 @@ def test_the_epoch_line_says_how_long_is_left() -> None:
     assert train.remaining(120.0, 10, 30.0) == ", about 20 min left"
     assert train.remaining(120.0, 10, 5.0) == ", about 5 min left", "the time box ends it sooner"
     assert train.remaining(20.0, 0, 30.0) == "", "nothing after the last epoch"
+    assert train.remaining(0.01, 2, 30.0) == ", about 1 s left", "never 'about 0 s'"
 
 
 def test_sidecars_name_data_by_relative_paths(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

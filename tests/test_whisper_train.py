@@ -466,7 +466,9 @@ def test_fine_tuning_refuses_a_pooling_it_does_not_train(toy: Path, tmp_path: Pa
 
 
 @pytest.mark.parametrize("pooling", ["mean+max", "attention", "attention+mean", "conv"])
-def test_fit_head_is_the_same_in_one_process_or_one_per_head(pooling: str) -> None:
+def test_fit_head_is_the_same_in_one_process_or_one_per_head(
+    pooling: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     """The ensemble's heads are seeded by their index, not by the worker that trains them."""
     rng = np.random.default_rng(5)
     centres = rng.standard_normal((len(LABELS), 6)).astype(np.float32) * 2
@@ -486,6 +488,10 @@ def test_fit_head_is_the_same_in_one_process_or_one_per_head(pooling: str) -> No
         )
         head, history, bias, _ = train_whisper.fit_head(train, val, settings, time.monotonic())
         assert len(history["loss"]) == 3 and head.get_layer("logits_1") is not None
+        if processes == 1:  # (the workers' lines do not reach capsys)
+            out = capsys.readouterr().out.splitlines()
+            lines = [line for line in out if line.startswith("head ") and " epoch " in line and "/3 " in line]
+            assert len(lines) == 6 and all(" left" in line for line in lines if " epoch   3/3" not in line)
         outputs.append((head.predict(val.x.astype(np.float32), verbose=0), bias))
     np.testing.assert_allclose(outputs[0][0], outputs[1][0], atol=1e-6)
     assert outputs[0][1] == outputs[1][1]

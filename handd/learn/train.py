@@ -258,7 +258,7 @@ def remaining(seconds_per_epoch: float, epochs_left: int, minutes_left: float) -
     seconds = min(seconds_per_epoch * epochs_left, max(0.0, 60 * minutes_left))
     if epochs_left <= 0 or seconds <= 0:
         return ""
-    shown = f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.0f} min"
+    shown = f"{max(1, round(seconds))} s" if seconds < 90 else f"{seconds / 60:.0f} min"
     return f", about {shown} left"
 
 

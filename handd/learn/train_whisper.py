@@ -41,7 +41,15 @@ from handd.errors import AudioError, TrainingError, noting_step
 from handd.learn import data, encoder, evaluate, synth
 from handd.learn.augment import NOISY_SNR_DB, RoomAugmenter, RoomAugmentSettings, noisy_window
 from handd.learn.data import Clip
-from handd.learn.train import os_error_line, progress, require_labels, staged, writable_folder, write_sidecar
+from handd.learn.train import (
+    os_error_line,
+    progress,
+    remaining,
+    require_labels,
+    staged,
+    writable_folder,
+    write_sidecar,
+)
 from handd.listen import features, wavfile
 from handd.listen.classifier import LABELS, SIDECAR_FORMAT, Classifier, sha256_of
 from handd.settings import setting
@@ -1025,6 +1033,7 @@ def _fit_one_head(index: int) -> tuple[DenseHead, dict[str, list[float]]]:
         k: [] for k in ("loss", "accuracy", "val_loss", "val_accuracy", "val_balanced_accuracy")
     }
     best: tuple[float, DenseHead | None, int, float] = (-1.0, None, 0, 0.0)
+    began = time.monotonic()
     for epoch, head, loss in train_dense_head(job.x, job.y, job.weights, settings, settings.seed + index):
         probs = _softmax(head.logits(job.val_x))
         accuracy, accepted = balanced_with(val_weights, val_set.y, evaluate.decide(probs))
@@ -1042,11 +1051,16 @@ def _fit_one_head(index: int) -> tuple[DenseHead, dict[str, list[float]]]:
         if scores["balanced_accuracy"] > best[0]:
             best = (scores["balanced_accuracy"], head.copy(), epoch, bias)
             marker = " *"
+        left = remaining(
+            (time.monotonic() - began) / epoch,
+            settings.epochs - epoch,
+            settings.max_minutes - (time.monotonic() - job.started) / 60,
+        )
         print(
             f"head {index + 1}/{settings.heads} epoch {epoch:3d}/{settings.epochs}  loss {loss:.4f}"
             f"  val_loss {history['val_loss'][-1]:.4f}  val speaker-balanced {accuracy:.4f} (unknown"
             f" accepted {accepted:.4f}); at {settings.threshold:g} with bias {bias:.2f}:"
-            f" {scores['balanced_accuracy']:.4f} / {scores['unknown_accepted']:.4f}{marker}",
+            f" {scores['balanced_accuracy']:.4f} / {scores['unknown_accepted']:.4f}{left}{marker}",
             flush=True,
         )
         if (time.monotonic() - job.started) / 60 > settings.max_minutes:
