@@ -9,6 +9,7 @@ import errno
 import io
 import re
 import shutil
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -188,6 +189,24 @@ def test_feature_progress_is_a_bar_with_an_eta_on_a_terminal_only(
     _features(clips, tmp_path / "b")
     assert quiet.getvalue() == "", "no bar in a log file"
     assert capsys.readouterr().out.strip().endswith(" s"), "one line at the end, with the time"
+
+
+def _features_if_interrupts_are_ignored(job: tuple[int, Path, str, int]) -> np.ndarray:
+    assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN, "Ctrl-C is the parent's to handle"
+    return np.zeros((job[3], *train.FEATURE_OF_ARCH["kws"].shape), np.float16)
+
+
+def test_the_feature_workers_leave_ctrl_c_to_the_parent(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A Ctrl-C during the feature extraction printed "Process ForkPoolWorker-1:" (and a traceback) per
+    # worker; the parent alone handles it (the pool ends, the run exits 130).
+    monkeypatch.setattr(train, "_features_of", _features_if_interrupts_are_ignored)
+    clips = [data.Clip(FIXTURES / "two_sc2test_0.wav", "two", "two", "toy", f"s{i}") for i in range(60)]
+    settings = train.quick_settings(processes=2)
+    params = train.FEATURE_OF_ARCH["kws"]
+    got = train.feature_set(clips, params, tmp_path, settings, AugmentSettings(), [], "clean")
+    assert got.x.shape == (60, *params.shape)
 
 
 def test_the_epoch_line_says_how_long_is_left() -> None:

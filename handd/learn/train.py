@@ -31,6 +31,7 @@ import io
 import json
 import os
 import shutil
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -252,6 +253,12 @@ def progress(total: int, what: str, unit: str = "clip", summary: bool = True) ->
     return update
 
 
+def ignore_interrupt() -> None:
+    """A worker process's initializer: Ctrl-C is the parent's to handle (it ends the pool, and the run
+    exits 130); in each worker it printed "Process ForkPoolWorker-N:" and a traceback."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def remaining(seconds_per_epoch: float, epochs_left: int, minutes_left: float) -> str:
     """The epoch line's ETA: the epochs still to run at the mean epoch time so far, or the time box if that
     ends sooner (early stopping may end it sooner still)."""
@@ -443,7 +450,7 @@ def feature_set(
     if settings.processes > 1 and len(jobs) > 50:
         import multiprocessing
 
-        with multiprocessing.get_context("fork").Pool(settings.processes) as pool:
+        with multiprocessing.get_context("fork").Pool(settings.processes, ignore_interrupt) as pool:
             results = pool.imap(_features_of, jobs, chunksize=32)
             for i, block in enumerate(results):
                 x[i * copies : (i + 1) * copies] = block
@@ -585,6 +592,7 @@ _TEACHER: Classifier | None = None
 
 def _load_teacher(path: Path) -> None:
     global _TEACHER
+    ignore_interrupt()
     _TEACHER = Classifier.load(path)
 
 

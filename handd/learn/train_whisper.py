@@ -42,6 +42,7 @@ from handd.learn import data, encoder, evaluate, synth
 from handd.learn.augment import NOISY_SNR_DB, RoomAugmenter, RoomAugmentSettings, noisy_window
 from handd.learn.data import Clip
 from handd.learn.train import (
+    ignore_interrupt,
     os_error_line,
     progress,
     remaining,
@@ -462,7 +463,7 @@ def _scores_of(model_path: Path, mels: npt.NDArray[np.float32], processes: int) 
             return _score_chunk(mels)
         import multiprocessing
 
-        with multiprocessing.get_context("fork").Pool(len(chunks)) as pool:
+        with multiprocessing.get_context("fork").Pool(len(chunks), ignore_interrupt) as pool:
             return np.concatenate(pool.map(_score_chunk, chunks, chunksize=1))
     finally:
         _SCORER = None
@@ -521,7 +522,7 @@ def encoded_set(
     if len(jobs) > 50 and context.processes > 1:
         import multiprocessing
 
-        with multiprocessing.get_context("fork").Pool(context.processes) as pool:
+        with multiprocessing.get_context("fork").Pool(context.processes, ignore_interrupt) as pool:
             results = pool.imap(_encode_job, jobs, chunksize=16)
             for i, (block, mel) in enumerate(results):
                 if x is None:
@@ -1096,7 +1097,7 @@ def fit_head(
         # trains in about the time of one head. An attention head is 75 times the arithmetic: as many
         # processes as ``processes`` (the cores), not one per head.
         workers = settings.heads if pools_once else min(settings.heads, settings.processes)
-        with multiprocessing.get_context("fork").Pool(workers) as pool:
+        with multiprocessing.get_context("fork").Pool(workers, ignore_interrupt) as pool:
             fitted = pool.map(_fit_one_head, indices, chunksize=1)
     else:
         fitted = [_fit_one_head(index) for index in indices]
