@@ -209,6 +209,37 @@ def test_the_feature_workers_leave_ctrl_c_to_the_parent(
     assert got.x.shape == (60, *params.shape)
 
 
+def test_synthesis_shows_its_progress(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A first run synthesizes thousands of clips (minutes) after one line that said "(cached)".
+    from handd.learn import synth
+
+    def make(cache_dir: Path, settings: Any, words: Any = None, progress: Any = None) -> list[data.Clip]:
+        assert progress is not None, "the trainer shows the synthesis's progress"
+        for done in range(1, 4):
+            progress(done, 3)
+        return []
+
+    class Stop(Exception):
+        pass
+
+    def stop(*args: Any) -> None:
+        raise Stop
+
+    monkeypatch.setattr(synth, "synthesize", make)
+    monkeypatch.setattr(train, "require_labels", lambda *args: None)
+    monkeypatch.setattr(train, "feature_set", stop)
+    terminal = _Terminal()
+    monkeypatch.setattr("sys.stderr", terminal)
+    folder = _labelled_folder(tmp_path / "clips")
+    with pytest.raises(Stop):
+        train.run(folder, tmp_path / "m" / "kws.tflite", train.quick_settings(), tmp_path / "cache")
+    assert "synthesized clips:" in terminal.getvalue() and "/3 [" in terminal.getvalue()
+    out = capsys.readouterr().out
+    assert "made once, reused by later runs" in out and "3 synthesized clips in " in out
+
+
 def test_the_epoch_line_says_how_long_is_left() -> None:
     assert train.remaining(20.0, 3, 30.0) == ", about 60 s left"
     assert train.remaining(120.0, 10, 30.0) == ", about 20 min left"

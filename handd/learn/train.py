@@ -253,6 +253,24 @@ def progress(total: int, what: str, unit: str = "clip", summary: bool = True) ->
     return update
 
 
+def synthesized(
+    cache_dir: Path, settings: synth.SynthSettings, words: Sequence[str] | None = None
+) -> list[Clip]:
+    """`synth.synthesize` with its clips still to make on a `progress` bar (the first run makes thousands:
+    minutes of espeak and piper; a rerun finds them all in the cache and shows nothing)."""
+    bar: list[Callable[[int | None], None]] = []
+
+    def made(done: int, total: int) -> None:
+        if not bar:
+            bar.append(progress(total, "synthesized clips"))
+        bar[0](done)
+
+    clips = synth.synthesize(cache_dir, settings, words=words, progress=made)
+    if bar:
+        bar[0](None)
+    return clips
+
+
 def ignore_interrupt() -> None:
     """A worker process's initializer: Ctrl-C is the parent's to handle (it ends the pool, and the run
     exits 130); in each worker it printed "Process ForkPoolWorker-N:" and a traceback."""
@@ -301,8 +319,8 @@ def run(
     synthetic: list[Clip] = []
     if settings.synth:
         synth_cfg = synth_settings or synth.SynthSettings(seed=settings.seed)
-        print(f"synthesizing speech into {cache / 'synth'} (cached)", flush=True)
-        synthetic = synth.synthesize(cache / "synth", synth_cfg)
+        print(f"synthetic speech under {cache / 'synth'} (made once, reused by later runs)", flush=True)
+        synthetic = synthesized(cache / "synth", synth_cfg)
     require_labels(data_dir, dataset, train_clips + synthetic)
     try:
         noise = [wavfile.read(path) for path in dataset.noise]

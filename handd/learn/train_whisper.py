@@ -48,6 +48,7 @@ from handd.learn.train import (
     remaining,
     require_labels,
     staged,
+    synthesized,
     writable_folder,
     write_sidecar,
 )
@@ -294,8 +295,8 @@ def run(
     synthetic: list[Clip] = []
     if settings.synth:
         synth_cfg = synth_settings or synth.SynthSettings(seed=settings.seed)
-        print(f"synthesizing speech into {cache / 'synth'} (cached)", flush=True)
-        synthetic = synth.synthesize(cache / "synth", synth_cfg)
+        print(f"synthetic speech under {cache / 'synth'} (made once, reused by later runs)", flush=True)
+        synthetic = synthesized(cache / "synth", synth_cfg)
         if settings.near_word_clips:
             near = synth.SynthSettings(
                 per_command=0,
@@ -305,7 +306,7 @@ def run(
                 engines=synth_cfg.engines,
                 shares=synth_cfg.shares,
             )
-            synthetic += synth.synthesize(cache / "synth", near, words=NEAR_WORDS)
+            synthetic += synthesized(cache / "synth", near, words=NEAR_WORDS)
     if settings.synth:
         require_labels(data_dir, dataset, train_clips + synthetic)
     if synthetic:
@@ -318,7 +319,7 @@ def run(
         print(f"rare other words (fewer than {settings.rare_word_below} real clips): {', '.join(rare)}")
     if rare and settings.synth and settings.rare_word_clips:
         rare_cfg = synth_settings or synth.SynthSettings(seed=settings.seed)
-        extra = synth.synthesize(
+        extra = synthesized(
             cache / "synth",
             replace(rare_cfg, per_command=0, per_unknown=settings.rare_word_clips, seed=rare_cfg.seed + 2),
             words=rare,
