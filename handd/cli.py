@@ -11,6 +11,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NoReturn
 
 from handd import __version__
 
@@ -71,6 +72,14 @@ def _count(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"{value} is below 0")
     return value
+
+
+class _OneLineErrors(argparse.ArgumentParser):
+    """The parser of `handd train` and `handd eval ...`: a malformed option is one stderr line (exit 2),
+    not the usage (ten lines for `handd train`) with the error under it."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (`{self.prog} --help` lists the options)\n")
 
 
 def _positive(text: str) -> int:
@@ -177,7 +186,8 @@ def _parser() -> argparse.ArgumentParser:
     enroll.set_defaults(func=_enroll)
 
     evaluate = sub.add_parser("eval", help="evaluate a model on labelled clips or a stream")
-    eval_sub = evaluate.add_subparsers(metavar="WHAT")
+    evaluate.__class__ = _OneLineErrors  # add_parser has no per-command class; this one adds no state
+    eval_sub = evaluate.add_subparsers(metavar="WHAT", parser_class=_OneLineErrors)
     clips = eval_sub.add_parser("clips", help="per-class recall, balanced accuracy, confusion matrix")
     clips.add_argument("folder", type=Path)
     clips.add_argument("--model", type=Path, action="append", default=None, help="repeatable")
@@ -282,6 +292,7 @@ def _parser() -> argparse.ArgumentParser:
     enroll_eval.set_defaults(func=_eval_enroll)
 
     train = sub.add_parser("train", help="train a model on a Speech Commands-style folder (train extra)")
+    train.__class__ = _OneLineErrors
     train.add_argument("data", type=Path)
     train.add_argument(
         "--arch",

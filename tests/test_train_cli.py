@@ -63,7 +63,17 @@ def test_a_malformed_training_option_is_refused_by_the_parser(
     with pytest.raises(SystemExit) as stopped:
         cli.main(["train", "data", *option])
     assert stopped.value.code == 2
-    assert capsys.readouterr().err.strip().splitlines()[-1] == f"handd train: error: {said}"
+    line = _one_line(capsys.readouterr().err)  # not the ten lines of usage above it
+    assert line == f"handd train: error: {said} (`handd train --help` lists the options)"
+
+
+def test_a_malformed_eval_option_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    for argv in (["eval", "clips", "data", "--split", "every"], ["eval", "stream", "data", "--minutes", "x"]):
+        with pytest.raises(SystemExit) as stopped:
+            cli.main(argv)
+        assert stopped.value.code == 2
+        line = _one_line(capsys.readouterr().err)
+        assert line.startswith(f"handd {' '.join(argv[:2])}: error: argument ") and "--help` lists" in line
 
 
 @pytest.mark.parametrize(
