@@ -230,7 +230,7 @@ def test_report_scores_at_the_thresholds_it_is_given(tmp_path: Path) -> None:
     assert at["0.85"]["per_class_recall"]["two"] == 0.5 and at["0.85"]["unknown_accepted"] == 0.0
     assert result.people["@0.85"].overall.unknown_accepted == 0.0
     text = report.markdown()
-    assert "bal acc @0.85 | unk acc @0.85" in text
+    assert "bal acc @0.85 | unk accepted @0.85" in text
     assert text.count("@0.7 |") == text.count("@0.85 |"), "a column pair in every table"
     with pytest.raises(ValueError, match="outside 0-1"):
         evaluate.report_thresholds([1.5])
@@ -261,3 +261,27 @@ def test_eval_clips_refuses_a_folder_without_clips(
 ) -> None:
     assert evaluate.main_clips(tmp_path, [KWS], "all", tmp_path / "out") == 2
     assert str(tmp_path) in capsys.readouterr().err
+
+
+@needs_model
+def test_eval_clips_names_its_folder_by_a_relative_path(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = _labelled_folder(tmp_path)
+    assert evaluate.main_clips(folder, [KWS], "all", tmp_path / "out") == 0
+    text = (tmp_path / "out" / "summary.md").read_text()
+    assert f"# Evaluation: {folder.name} (all split)" in text and str(tmp_path) not in text
+    assert "unk acc " not in text and "unk accepted top" in text
+
+
+@needs_model
+def test_eval_clips_says_in_its_report_which_clips_it_left_out(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = _labelled_folder(tmp_path)
+    shutil.copy(FIXTURES / "not_a_wav.wav", folder / "two" / "two_bad_0.wav")
+    assert evaluate.main_clips(folder, [KWS], "all", tmp_path / "out") == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("handd eval clips: skipped ") and "two_bad_0.wav" in err[0]
+    text = (tmp_path / "out" / "summary.md").read_text()
+    assert "Left out: 1 clip(s) that are not readable WAV files (two/two_bad_0.wav)." in text

@@ -117,3 +117,10 @@ def test_a_model_at_another_sample_rate_is_refused_naming_the_field(
 def test_a_sidecar_without_a_sample_rate_is_16_khz(tmp_path: Path) -> None:
     model, _ = _copy(tmp_path, "kws", "feature", None, field="sample_rate")
     assert Classifier.load(model).params.sample_rate == 16000
+
+
+def test_a_folder_given_as_the_model_is_named_a_folder(tmp_path: Path) -> None:
+    folder = tmp_path / "models"
+    folder.mkdir()
+    with pytest.raises(ModelError, match="is a folder, not a model file"):  # was: 'no such model file'
+        Classifier.load(folder)

@@ -358,7 +358,9 @@ class Report:
     results: list[Result] = field(default_factory=list)
     history: dict[str, list[float]] | None = None
     notes: list[str] = field(default_factory=list)
-    """Markdown lines of a "Training" section after the figures (e.g. what fine-tuning kept)."""
+    """Markdown lines of a section after the figures (e.g. what fine-tuning kept)."""
+    notes_title: str = "Training"
+    """That section's heading."""
     thresholds: tuple[float, ...] = THRESHOLDS
     """The thresholds each result is also scored at (a column pair each), in order."""
 
@@ -388,7 +390,9 @@ class Report:
         rules = ["top", *(f"@{t:g}" for t in self.thresholds)]
         lines = [f"# Evaluation: {self.title}", ""]
         lines += [
-            "Accepted = the top label is a command; at threshold t a command below t counts as unknown.",
+            "unk accepted = the share of unknown clips (other words) accepted as a command: the top",
+            "label is a command (at threshold t: and scores t or more; below t a command counts as",
+            "unknown). Lower is better. Confusion matrices: the top label, no threshold.",
             "Speaker-balanced: within each class every speaker counts once (their recall of it), then",
             "the classes are averaged; 95 % intervals from a two-stage bootstrap over the speakers and",
             "their clips (`handd.learn.evaluate.speaker_balanced`). Clip-counted figures follow.",
@@ -396,7 +400,7 @@ class Report:
             "## Speaker-balanced",
             "",
             "| split | variant | clips | speakers | "
-            + " | ".join(f"bal acc {r} | unk acc {r}" for r in rules)
+            + " | ".join(f"bal acc {r} | unk accepted {r}" for r in rules)
             + " |",
             "|---" * (4 + 2 * len(rules)) + "|",
         ]
@@ -416,7 +420,7 @@ class Report:
         ]
         lines += [
             "| split | variant | source | clips | speakers | "
-            + " | ".join(f"bal acc {r} | unk acc {r}" for r in rules)
+            + " | ".join(f"bal acc {r} | unk accepted {r}" for r in rules)
             + " |",
             "|---" * (5 + 2 * len(rules)) + "|",
         ]
@@ -447,7 +451,7 @@ class Report:
         lines += ["", "## Clip-counted (every clip counts once)", ""]
         lines += [
             "| split | variant | clips | balanced acc | accuracy | unknown accepted | "
-            + " | ".join(f"bal acc @{t:g} | unk acc @{t:g}" for t in self.thresholds)
+            + " | ".join(f"bal acc @{t:g} | unk accepted @{t:g}" for t in self.thresholds)
             + " |"
         ]
         lines += ["|---" * (6 + 2 * len(self.thresholds)) + "|"]
@@ -475,7 +479,7 @@ class Report:
                 + " |"
             )
         if self.notes:
-            lines += ["", "## Training", "", *self.notes]
+            lines += ["", f"## {self.notes_title}", "", *self.notes]
         return "\n".join(lines) + "\n"
 
     def write(self, folder: Path) -> str:
@@ -486,7 +490,9 @@ class Report:
         for r in self.results:
             name = f"confusion_{_slug(r.split)}_{_slug(r.variant)}.png"
             plot_confusion(
-                confusion(r.y, decide(r.probs)), f"{self.title}: {r.split}, {r.variant}", folder / name
+                confusion(r.y, decide(r.probs)),
+                f"{self.title}: {r.split}, {r.variant} (top label)",
+                folder / name,
             )
             pictures.append(name)
         if self.history:
@@ -545,7 +551,9 @@ def plot_curves(history: dict[str, list[float]], title: str, path: Path) -> None
 
     epochs = np.arange(1, len(history["loss"]) + 1)
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
-    left.plot(epochs, history["loss"], "o-", markersize=3, label="training")
+    from matplotlib.ticker import MaxNLocator
+
+    left.plot(epochs, history["loss"], "o-", markersize=3, label="training (class-weighted)")
     left.plot(epochs, history["val_loss"], "o-", markersize=3, label="validation")
     left.set_xlabel("epoch")
     left.set_ylabel("loss")
@@ -555,6 +563,8 @@ def plot_curves(history: dict[str, list[float]], title: str, path: Path) -> None
     if "val_balanced_accuracy" in history:
         right.plot(epochs, history["val_balanced_accuracy"], label="validation balanced accuracy")
     right.set_xlabel("epoch")
+    for axis in (left, right):
+        axis.xaxis.set_major_locator(MaxNLocator(integer=True))  # epochs are whole
     right.set_ylabel("accuracy")
     right.set_ylim(0, 1)
     right.legend()
@@ -618,18 +628,26 @@ def main_clips(
             f"handd eval clips: --noisy needs non-empty {folder}/{data.NOISE_FOLDER}/*.wav", file=sys.stderr
         )
         return 2
-    recordings, kept, places, failures = [], [], [], 0
+    recordings, kept, places, skipped = [], [], [], []
     for index, clip in enumerate(clips):
         try:
             recordings.append(wavfile.read(clip.path))
             places.append(index)  # the clip's place in the split seeds its noisy window
         except AudioError as error:
             print(f"handd eval clips: skipped {error}", file=sys.stderr)
-            failures += 1
+            skipped.append(clip)
             continue
         kept.append(clip)
+    failures = len(skipped)
     y = np.array([LABELS.index(clip.label) for clip in kept], np.int64)
-    report = Report(title=f"{folder} ({split} split)", thresholds=report_thresholds(thresholds))
+    # The folder as a relative path or its name: the report travels, this machine's paths should not.
+    title = f"{data.portable_path(folder)} ({split} split)"
+    report = Report(title=title, thresholds=report_thresholds(thresholds))
+    if skipped:
+        # The report travels without the stderr that said so: it says itself which clips it left out.
+        names = ", ".join(data.portable_path(clip.path.relative_to(folder)) for clip in skipped)
+        report.notes_title = "Clips left out"
+        report.notes = [f"Left out: {len(skipped)} clip(s) that are not readable WAV files ({names})."]
     for model in loaded:
         # Each model gets the window length its sidecar asks for (1 s, or 1.5 s for the Whisper encoder).
         windows = [wavfile.one_second(samples, model.window_samples) for samples in recordings]

@@ -143,6 +143,13 @@ def plan(cache_dir: Path, settings: SynthSettings, words: Sequence[str] | None =
     return jobs
 
 
+def _ignore_interrupt() -> None:
+    """The workers' initializer: Ctrl-C is the parent's (as `handd.learn.train.ignore_interrupt`)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def synthesize(
     cache_dir: str | Path,
     settings: SynthSettings = SynthSettings(),
@@ -157,7 +164,7 @@ def synthesize(
         if settings.processes > 1 and len(todo) > 20:
             import multiprocessing
 
-            with multiprocessing.get_context("fork").Pool(settings.processes) as pool:
+            with multiprocessing.get_context("fork").Pool(settings.processes, _ignore_interrupt) as pool:
                 for done, _ in enumerate(pool.imap_unordered(_make, todo, chunksize=8), 1):
                     if progress:
                         progress(done, len(todo))

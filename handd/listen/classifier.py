@@ -377,6 +377,8 @@ class Classifier:
     ) -> Classifier:
         path = Path(model_path)
         name = str(path)
+        if path.is_dir():
+            raise ModelError(name, "is a folder, not a model file (a .tflite beside its .json)")
         if not path.is_file():
             raise ModelError(name, "no such model file")
         side = sidecar_path(path)
