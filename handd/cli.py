@@ -63,15 +63,20 @@ NO_DECISION = "not applied: scores only (handd replay applies threshold, other-v
 (the daemon's decision needs its config, the trigger's window and the stream: `handd replay` has them)."""
 
 
-def _count(text: str) -> int:
-    """An argparse type: a whole number, 0 or more."""
+def _whole(text: str, least: int) -> int:
+    """An argparse type's body: a whole number, ``least`` or more."""
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{value} is below 0")
+    if value < least:
+        raise argparse.ArgumentTypeError(f"{value} is below {least}")
     return value
+
+
+def _count(text: str) -> int:
+    """An argparse type: a whole number, 0 or more."""
+    return _whole(text, 0)
 
 
 class _OneLineErrors(argparse.ArgumentParser):
@@ -84,13 +89,7 @@ class _OneLineErrors(argparse.ArgumentParser):
 
 def _positive(text: str) -> int:
     """An argparse type: a whole number, 1 or more."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} is below 1")
-    return value
+    return _whole(text, 1)
 
 
 def _minutes(text: str) -> float:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from clip_helpers import labelled_folder
 
 from handd.learn import evaluate
 from handd.listen import wavfile
@@ -174,23 +175,12 @@ def test_speaker_balanced_refuses_mismatched_inputs() -> None:
 KWS = DEFAULT_MODEL.parent / "kws.tflite"
 
 
-def _labelled_folder(tmp_path: Path) -> Path:
-    """The fixture clips of the vocabulary's words, in a Speech Commands-style folder (one per label)."""
-    folder = tmp_path / "clips"
-    for wav in FIXTURES.glob("*.wav"):
-        label = wav.name.split("_")[0]
-        if label in LABELS:
-            (folder / label).mkdir(parents=True, exist_ok=True)
-            shutil.copy(wav, folder / label / wav.name)
-    return folder
-
-
 needs_model = pytest.mark.skipif(not KWS.is_file(), reason="models/kws.tflite not trained yet")
 
 
 @needs_model
 def test_eval_clips_on_a_labelled_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    folder = _labelled_folder(tmp_path)
+    folder = labelled_folder(tmp_path / "clips")
     out = tmp_path / "report"
     assert evaluate.main_clips(folder, [KWS], "all", out) == 0
     text = capsys.readouterr().out
@@ -203,7 +193,7 @@ def test_eval_clips_on_a_labelled_folder(tmp_path: Path, capsys: pytest.CaptureF
 def test_eval_clips_noisy_adds_rows_over_the_background(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    folder = _labelled_folder(tmp_path)
+    folder = labelled_folder(tmp_path / "clips")
     # Without background recordings there is nothing to mix: a clear refusal, not clean rows called noisy.
     assert evaluate.main_clips(folder, [KWS], "all", tmp_path / "a", noisy=True) == 2
     assert "_background_noise_" in capsys.readouterr().err
@@ -240,7 +230,7 @@ def test_report_scores_at_the_thresholds_it_is_given(tmp_path: Path) -> None:
 def test_eval_clips_adds_the_configs_threshold(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from handd import cli
 
-    folder = _labelled_folder(tmp_path)
+    folder = labelled_folder(tmp_path / "clips")
     config = tmp_path / "handd.yaml"
     config.write_text("decision:\n  threshold: 0.85\n")
     out = str(tmp_path / "out")
@@ -267,7 +257,7 @@ def test_eval_clips_refuses_a_folder_without_clips(
 def test_eval_clips_names_its_folder_by_a_relative_path(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    folder = _labelled_folder(tmp_path)
+    folder = labelled_folder(tmp_path / "clips")
     assert evaluate.main_clips(folder, [KWS], "all", tmp_path / "out") == 0
     text = (tmp_path / "out" / "summary.md").read_text()
     assert f"# Evaluation: {folder.name} (all split)" in text and str(tmp_path) not in text
@@ -278,7 +268,7 @@ def test_eval_clips_names_its_folder_by_a_relative_path(
 def test_eval_clips_says_in_its_report_which_clips_it_left_out(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    folder = _labelled_folder(tmp_path)
+    folder = labelled_folder(tmp_path / "clips")
     shutil.copy(FIXTURES / "not_a_wav.wav", folder / "two" / "two_bad_0.wav")
     assert evaluate.main_clips(folder, [KWS], "all", tmp_path / "out") == 1
     err = capsys.readouterr().err.strip().splitlines()

@@ -15,25 +15,15 @@ from typing import Any
 
 import numpy as np
 import pytest
+from clip_helpers import labelled_folder
 
 from handd import cli
 from handd.errors import TrainingError
 from handd.learn import data, evaluate, train
 from handd.learn.augment import AugmentSettings
-from handd.listen.classifier import LABELS
 
 FIXTURES = Path(__file__).parent / "data"
 KWS = Path(__file__).resolve().parents[1] / "models" / "kws.tflite"
-
-
-def _labelled_folder(root: Path, words: tuple[str, ...] = LABELS) -> Path:
-    """Fixture clips in a Speech Commands-style folder, one subfolder per word of theirs in ``words``."""
-    for wav in FIXTURES.glob("*.wav"):
-        word = wav.name.split("_")[0]
-        if word in words:
-            (root / word).mkdir(parents=True, exist_ok=True)
-            shutil.copy(wav, root / word / wav.name)
-    return root
 
 
 def _never(*args: Any, **kwargs: Any) -> Any:
@@ -135,7 +125,7 @@ def test_a_full_disk_is_one_line_naming_the_step(
 def test_an_output_folder_that_cannot_be_written_is_refused_before_any_feature(
     which: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    folder = _labelled_folder(tmp_path / "clips")
+    folder = labelled_folder(tmp_path / "clips")
     (tmp_path / "a_file").write_text("")
     outputs = {"--out": tmp_path / "m" / "kws.tflite", "--report": tmp_path / "r", "--cache": tmp_path / "c"}
     outputs[which] = tmp_path / "a_file" / ("kws.tflite" if which == "--out" else "sub")
@@ -165,7 +155,7 @@ def test_a_folder_without_a_command_word_is_refused(
 
 
 def test_a_training_set_without_a_label_is_refused(tmp_path: Path) -> None:
-    folder = _labelled_folder(tmp_path / "clips", ("zero", "one", "unknown"))
+    folder = labelled_folder(tmp_path / "clips", ("zero", "one", "unknown"))
     dataset = data.load_folder(folder)
     with pytest.raises(TrainingError, match=r"the training speakers say no two, three, four, five, on, off"):
         train.require_labels(folder, dataset, dataset.select("all"))
@@ -185,7 +175,7 @@ def _features(clips: list[data.Clip], cache: Path) -> None:
 def test_feature_progress_is_a_bar_with_an_eta_on_a_terminal_only(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    clips = data.load_folder(_labelled_folder(tmp_path / "clips")).select("all")
+    clips = data.load_folder(labelled_folder(tmp_path / "clips")).select("all")
     terminal = _Terminal()
     monkeypatch.setattr("sys.stderr", terminal)
     _features(clips, tmp_path / "a")
@@ -242,7 +232,7 @@ def test_synthesis_shows_its_progress(
     monkeypatch.setattr(train, "feature_set", stop)
     terminal = _Terminal()
     monkeypatch.setattr("sys.stderr", terminal)
-    folder = _labelled_folder(tmp_path / "clips")
+    folder = labelled_folder(tmp_path / "clips")
     with pytest.raises(Stop):
         train.run(folder, tmp_path / "m" / "kws.tflite", train.quick_settings(), tmp_path / "cache")
     assert "synthesized clips:" in terminal.getvalue() and "/3 [" in terminal.getvalue()
@@ -270,7 +260,7 @@ def test_sidecars_name_data_by_relative_paths(tmp_path: Path, monkeypatch: pytes
 def test_eval_clips_refuses_an_unwritable_out_before_scoring(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    folder = _labelled_folder(tmp_path / "clips")
+    folder = labelled_folder(tmp_path / "clips")
     (tmp_path / "a_file").write_text("")
     monkeypatch.setattr(evaluate, "main_clips", _never)
     out = tmp_path / "a_file" / "eval"
@@ -300,7 +290,7 @@ def test_eval_clips_says_a_full_disk_and_a_bug_in_one_line(
 def test_a_corrupt_clip_in_the_training_folder_is_one_line(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    folder = _labelled_folder(tmp_path / "clips")
+    folder = labelled_folder(tmp_path / "clips")
     shutil.copy(FIXTURES / "truncated.wav", folder / "two" / "two_bad_0.wav")
     monkeypatch.setattr(train, "require_labels", lambda *args: None)  # the few fixtures: any split
     monkeypatch.setattr(train, "fit", _never)
