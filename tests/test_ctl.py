@@ -415,7 +415,7 @@ def test_a_refusal_names_the_request_once() -> None:
         ctl.check_reply(
             {"ok": False, "error": "bad_args", "message": "history: n = 0 is outside [1, 100]"}, "history"
         )
-    assert str(caught.value) == "handd refused history: n = 0 is outside [1, 100]"
+    assert str(caught.value) == "handd refused history (bad_args): n = 0 is outside [1, 100]"
     with pytest.raises(ctl.CtlError) as caught:
         ctl.check_reply(
             {"ok": False, "error": "refused", "message": "clear_fault refused: no fault"}, "clear_fault"

@@ -184,7 +184,10 @@ def check_reply(reply: dict[str, Any], op: str = "the request") -> dict[str, Any
         raise CtlError(EXIT_PERMISSION, f"handd refused: {message}: {PERMISSION_HINT}")
     if code == "internal_error":
         raise CtlError(EXIT_REFUSED, f"handd failed on {command}: {message} (journalctl -u handd has more)")
-    raise CtlError(EXIT_REFUSED, f"handd refused {command}: {message}")
+    # The protocol's error code stays in the line for scripts (`too_many_clients`, `bad_args`), except the
+    # plain `refused`, which the words already say.
+    because = "" if code == "refused" else f" ({code})"
+    raise CtlError(EXIT_REFUSED, f"handd refused {command}{because}: {message}")
 
 
 def _reason(op: str, message: Any) -> str:
