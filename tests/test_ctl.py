@@ -128,6 +128,11 @@ def test_socket_from_environment_and_flag(server: ServerThread, monkeypatch: pyt
     monkeypatch.setenv("HANDD_SOCKET", "/nonexistent/control.sock")
     assert ctl.main(["ping"], out=io.StringIO()) == 3
     assert ctl.main(["--socket", server.path, "ping"], out=io.StringIO()) == 0
+    # An empty --socket (a script's --socket "$UNSET") is no --socket: an emergency stop must not be turned
+    # away over it (DESIGN.md), and the hand it reaches is the one $HANDD_SOCKET or the default names.
+    monkeypatch.setenv("HANDD_SOCKET", server.path)
+    assert ctl.main(["--socket", "", "stop"], out=io.StringIO()) == 0
+    assert server.hand.requests[-1][0] == "stop"
 
 
 def test_a_reply_that_is_not_the_protocol_exits_5(sock_dir: Path) -> None:
@@ -439,7 +444,6 @@ def test_a_refusal_names_the_request_once() -> None:
         (["enroll", "--free-speech", "61"], "61 is outside 0..60"),
         (["override", "-1,0,0,0,0"], "pose[0] = -1.0 is outside [0, 1]"),  # was: 'required: POSE'
         (["enroll", "--words", "one,TWO"], "'TWO' is not a lowercase word"),  # was: refused by handd, exit 1
-        (["--socket", "", "stop"], "--socket: empty path"),  # was: the default socket, silently
     ],
 )
 def test_bad_arguments_are_usage_errors_without_the_daemon(

@@ -800,13 +800,6 @@ def _bounded(kind: type, low: float, high: float, what: str) -> Any:
     return parse
 
 
-def _socket_path(text: str) -> str:
-    """``--socket PATH``: an empty one (``--socket "$UNSET"``) is a mistake, not a wish for the default."""
-    if not text:
-        raise argparse.ArgumentTypeError("empty path (leave --socket out for $HANDD_SOCKET or the default)")
-    return text
-
-
 def _enroll_words(text: str) -> list[str]:
     """``--words one,two``: 1..16 lowercase words, as the control protocol takes them."""
     words = [word.strip() for word in text.split(",") if word.strip()]
@@ -823,10 +816,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="handctl", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
-        "--socket",
-        type=_socket_path,
-        default=None,
-        help=f"control socket (default $HANDD_SOCKET, else {DEFAULT_SOCKET})",
+        "--socket", default=None, help=f"control socket (default $HANDD_SOCKET, else {DEFAULT_SOCKET})"
     )
     parser.add_argument(
         "--timeout",
