@@ -92,6 +92,17 @@ def _positive(text: str) -> int:
     return _whole(text, 1)
 
 
+def _share(text: str) -> float:
+    """An argparse type: a threshold, 0 to 1."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text} is outside 0-1")
+    return value
+
+
 def _minutes(text: str) -> float:
     """An argparse type: a time in minutes, above 0."""
     try:
@@ -203,7 +214,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     clips.add_argument(
         "--threshold",
-        type=float,
+        type=_share,
         action="append",
         default=[],
         metavar="T",
@@ -556,10 +567,6 @@ def _eval_clips_checked(args: argparse.Namespace) -> int:
         except HanddError as error:
             print(f"handd eval clips: {error}", file=sys.stderr)
             return 2
-    bad = [t for t in extra if not 0.0 <= t <= 1.0]
-    if bad:
-        print(f"handd eval clips: --threshold {bad[0]:g} is outside 0-1", file=sys.stderr)
-        return 2
     try:
         writable_folder(args.out, "--out")  # before the scoring, not after it
     except HanddError as error:

@@ -242,8 +242,11 @@ def test_eval_clips_adds_the_configs_threshold(tmp_path: Path, capsys: pytest.Ca
     assert cli.main([*base, "--config", str(config)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "malformed YAML" in err[0] and err[0].startswith("handd eval clips: ")
-    assert cli.main([*base, "--threshold", "1.5"]) == 2
-    assert "--threshold 1.5 is outside 0-1" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as usage:
+        cli.main([*base, "--threshold", "1.5"])
+    assert usage.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--threshold: 1.5 is outside 0-1" in err[0]
 
 
 def test_eval_clips_refuses_a_folder_without_clips(

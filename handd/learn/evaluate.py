@@ -638,7 +638,6 @@ def main_clips(
             skipped.append(clip)
             continue
         kept.append(clip)
-    failures = len(skipped)
     y = np.array([LABELS.index(clip.label) for clip in kept], np.int64)
     # The folder as a relative path or its name: the report travels, this machine's paths should not.
     title = f"{data.portable_path(folder)} ({split} split)"
@@ -665,4 +664,4 @@ def main_clips(
                 name, variant, y, probs, [clip.source for clip in kept], [clip.speaker for clip in kept]
             )
     print(report.write(out), end="")
-    return 1 if failures else 0
+    return 1 if skipped else 0

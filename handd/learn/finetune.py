@@ -78,6 +78,7 @@ def finetune(
     import tensorflow as tf
 
     from handd.learn import train_whisper
+    from handd.learn.train import progress as progress_bar
 
     start = weights.layers - settings.finetune_blocks
     names = encoder.tail_variables(weights, start)
@@ -176,7 +177,7 @@ def finetune(
             break
         order = rng.permutation(len(train.y))
         losses: list[float] = []
-        progress = train_whisper._progress(
+        progress = progress_bar(
             int(np.ceil(len(order) / size)), f"batches of fine-tuning epoch {epoch}", "batch"
         )
         for begin in range(0, len(order), size):

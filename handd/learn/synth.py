@@ -143,8 +143,10 @@ def plan(cache_dir: Path, settings: SynthSettings, words: Sequence[str] | None =
     return jobs
 
 
-def _ignore_interrupt() -> None:
-    """The workers' initializer: Ctrl-C is the parent's (as `handd.learn.train.ignore_interrupt`)."""
+def ignore_interrupt() -> None:
+    """A worker process's initializer: Ctrl-C is the parent's to handle (it ends the pool, and the run
+    exits 130); in each worker it printed "Process ForkPoolWorker-N:" and a traceback. Every training
+    pool uses it (`handd.learn.train`, `handd.learn.train_whisper`)."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -164,7 +166,7 @@ def synthesize(
         if settings.processes > 1 and len(todo) > 20:
             import multiprocessing
 
-            with multiprocessing.get_context("fork").Pool(settings.processes, _ignore_interrupt) as pool:
+            with multiprocessing.get_context("fork").Pool(settings.processes, ignore_interrupt) as pool:
                 for done, _ in enumerate(pool.imap_unordered(_make, todo, chunksize=8), 1):
                     if progress:
                         progress(done, len(todo))

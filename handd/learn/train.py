@@ -31,7 +31,6 @@ import io
 import json
 import os
 import shutil
-import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -48,6 +47,7 @@ from handd.errors import AudioError, ModelError, TrainingError, noting_step
 from handd.learn import data, evaluate, synth
 from handd.learn.augment import NOISY_SNR_DB, Augmenter, AugmentSettings, noisy_window
 from handd.learn.data import Clip
+from handd.learn.synth import ignore_interrupt
 from handd.listen import features, wavfile
 from handd.listen.classifier import LABELS, SIDECAR_FORMAT, Classifier, sha256_of, sidecar_path
 from handd.listen.features import FeatureParams
@@ -269,12 +269,6 @@ def synthesized(
     if bar:
         bar[0](None)
     return clips
-
-
-def ignore_interrupt() -> None:
-    """A worker process's initializer: Ctrl-C is the parent's to handle (it ends the pool, and the run
-    exits 130); in each worker it printed "Process ForkPoolWorker-N:" and a traceback."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def remaining(seconds_per_epoch: float, epochs_left: int, minutes_left: float) -> str:

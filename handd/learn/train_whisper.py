@@ -41,8 +41,8 @@ from handd.errors import AudioError, TrainingError, noting_step
 from handd.learn import data, encoder, evaluate, synth
 from handd.learn.augment import NOISY_SNR_DB, RoomAugmenter, RoomAugmentSettings, noisy_window
 from handd.learn.data import Clip
+from handd.learn.synth import ignore_interrupt
 from handd.learn.train import (
-    ignore_interrupt,
     os_error_line,
     progress,
     remaining,
@@ -519,7 +519,7 @@ def encoded_set(
     mels = np.zeros(
         (len(jobs) * copies, *PARAMS.shape) if keep_mels else (len(jobs) * copies, 1, 1), np.float32
     )
-    progress = _progress(len(jobs), f"{mode} windows")
+    update = progress(len(jobs), f"{mode} windows")
     if len(jobs) > 50 and context.processes > 1:
         import multiprocessing
 
@@ -531,7 +531,7 @@ def encoded_set(
                 x[i * copies : (i + 1) * copies] = block
                 if keep_mels:
                     mels[i * copies : (i + 1) * copies] = mel
-                progress(i + 1)
+                update(i + 1)
     else:
         for i, job in enumerate(jobs):
             block, mel = _encode_job(job)
@@ -540,8 +540,8 @@ def encoded_set(
             x[i * copies : (i + 1) * copies] = block
             if keep_mels:
                 mels[i * copies : (i + 1) * copies] = mel
-            progress(i + 1)
-    progress(None)
+            update(i + 1)
+    update(None)
     if x is None:
         x = np.zeros((0, steps, 1), np.float16)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -549,10 +549,6 @@ def encoded_set(
     np.savez(path.with_suffix(".part.npz"), x=x, mels=stored_mels)
     path.with_suffix(".part.npz").replace(path)
     return EncodedSet(x, y, sources, speakers, mels if keep_mels else None)
-
-
-_progress = progress
-"""`train.progress` (`handd.learn.finetune` shows its batches with it)."""
 
 
 def _encode_job(job: tuple[int, Path, Mode, int]) -> tuple[npt.NDArray[np.float16], npt.NDArray[np.float32]]:
